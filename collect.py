@@ -1,0 +1,688 @@
+"""Stage 1 of the L2M pipeline: environments, the dataset format, and the data collectors.
+
+    python collect.py --suite mt40 --policy scripted --episodes 100 --out data
+    python collect.py --suite dmc10 --policy sac --steps 100000 --out data
+    python collect.py --import PATH --out data
+
+Everything later reads what this file writes:
+  * `make_env(task)`: Meta-World and DMControl tasks behind one gymnasium-style interface whose
+    observations are the paper's 204-dim *unified state* (appendix 'MDDT': every observation type of
+    every task has its own slice; unused dims are zero), and `VecEnv`, which steps many of them as a batch.
+  * The dataset format (DESIGN section 4): one folder per task, `data/<domain>/<task>/`, holding
+    `observations.npy` (raw, unpadded), `actions.npy`, `rewards.npy`, `episode_ends.npy` and `meta.json`
+    (statistics, settings, sha256 of each array). `load_dataset` memory-maps and validates it and samples
+    context windows by index arithmetic, so a 100M-transition dataset never has to fit in memory.
+  * Collectors: `sac` (the paper's appendix 'Dataset': the whole replay buffer of a SAC agent),
+    `scripted` (Meta-World's expert policies under a noise schedule from random to expert), `random`.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import hashlib
+import json
+import os
+import re
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering: don't look for a display
+import numpy as np
+
+# ----------------------------------------------------------------------------------------------------
+# Facts from the paper and the authors' release (appendix 'Environments', 'MDDT', 'Dataset')
+
+CW10 = ["hammer", "push-wall", "faucet-close", "push-back", "stick-pull", "handle-press-side", "push",
+        "shelf-place", "window-close", "peg-unplug-side"]  # Continual World's fixed order
+MT40 = ["assembly", "basketball", "bin-picking", "box-close", "button-press", "button-press-topdown",
+        "button-press-topdown-wall", "button-press-wall", "coffee-button", "coffee-pull", "coffee-push",
+        "dial-turn", "disassemble", "door-close", "door-lock", "door-open", "door-unlock", "drawer-close",
+        "drawer-open", "faucet-open", "hand-insert", "handle-press", "handle-pull", "handle-pull-side",
+        "lever-pull", "peg-insert-side", "pick-out-of-hole", "pick-place", "pick-place-wall",
+        "plate-slide", "plate-slide-back", "plate-slide-back-side", "plate-slide-side", "reach",
+        "reach-wall", "soccer", "stick-push", "sweep", "sweep-into", "window-open"]
+DMC10 = ["cartpole-balance", "finger-turn_easy", "finger-turn_hard", "fish-upright", "hopper-stand",
+         "pendulum-swingup", "point_mass-easy", "reacher-hard", "walker-run", "walker-stand"]
+DMC6 = ["ball_in_cup-catch", "cartpole-swingup", "cheetah-run", "finger-spin", "reacher-easy", "walker-walk"]
+SUITES = {
+    "mt40": [t + "-v3" for t in MT40], "cw10": [t + "-v3" for t in CW10],
+    "mt50": [t + "-v3" for t in MT40 + CW10], "dmc10": DMC10, "dmc6": DMC6, "dmc16": DMC10 + DMC6,
+}
+
+STATE_DIM = 204     # the unified state space (appendix 'MDDT')
+MAX_ACT_DIM = 6     # actions are padded to 6 tokens
+# DMControl observation type -> (first index, width) in the unified state; Meta-World uses 0..38.
+UNIFIED_LAYOUT = {
+    "orientations": (0, 14), "velocity": (14, 27), "position": (41, 8), "touch": (49, 5),
+    "target_position": (54, 2), "dist_to_target": (56, 1), "joint_angles": (57, 21), "upright": (78, 1),
+    "target": (79, 3), "head_height": (82, 1), "extremities": (83, 12), "torso_vertical": (95, 3),
+    "com_velocity": (98, 3), "arm_pos": (101, 16), "arm_vel": (117, 8), "hand_pos": (125, 4),
+    "object_pos": (129, 4), "object_vel": (133, 3), "target_pos": (136, 4), "orientation": (140, 2),
+    "to_target": (142, 2), "joints": (144, 14), "body_velocities": (158, 45), "height": (203, 1),
+}
+REWARD_SCALE = {"metaworld": 200.0, "dmcontrol": 100.0}  # RTGs land roughly in [0, 10] (section 2.3)
+EPISODE_STEPS = {"metaworld": 200, "dmcontrol": 1000}
+# DMControl [random-policy return, mean return of the authors' dataset]: the constants of the paper's
+# data-normalized score, (score - random) / (data mean - random) (appendix 'Environments').
+DMC_RANDOM_AND_DATA_MEAN = {
+    "ball_in_cup-catch": (0.0, 926.719), "cartpole-balance": (350.391, 938.506),
+    "cartpole-swingup": (27.414, 766.15), "cheetah-run": (3.207, 324.045), "finger-spin": (0.2, 834.629),
+    "finger-turn_easy": (57.8, 800.645), "finger-turn_hard": (40.6, 676.144),
+    "fish-upright": (229.406, 547.962), "hopper-stand": (1.296, 266.783), "pendulum-swingup": (0.0, 614.491),
+    "point_mass-easy": (1.341, 779.273), "reacher-easy": (33.0, 849.241), "reacher-hard": (8.0, 779.947),
+    "walker-run": (23.427, 344.794), "walker-stand": (134.701, 816.322), "walker-walk": (30.193, 773.174),
+}
+# Maximum return in the authors' datasets: the target return when acting on their imported data.
+PAPER_TARGET_RETURN = {
+    "assembly": 1285.642, "basketball": 1597.018, "bin-picking": 1308.598, "box-close": 1127.9013,
+    "button-press": 1604.5227, "button-press-topdown": 1384.7, "button-press-topdown-wall": 1388.598,
+    "button-press-wall": 1614.572, "coffee-button": 1698.32, "coffee-pull": 1475.0727,
+    "coffee-push": 1694.6847, "dial-turn": 1887.328, "disassemble": 1536.4567, "door-close": 1587.8,
+    "door-lock": 1831.5373, "door-open": 1608.812, "door-unlock": 1794.7213, "drawer-close": 1880.0,
+    "drawer-open": 1762.81, "faucet-close": 1798.588, "faucet-open": 1783.7487, "hammer": 1724.842,
+    "hand-insert": 1789.0467, "handle-press": 1929.8347, "handle-press-side": 1897.76,
+    "handle-pull": 1759.07, "handle-pull-side": 1710.8367, "lever-pull": 1677.1973,
+    "peg-insert-side": 1695.9867, "peg-unplug-side": 1619.82, "pick-out-of-hole": 1588.1173,
+    "pick-place": 1300.692, "pick-place-wall": 1654.644, "plate-slide": 1713.0807,
+    "plate-slide-back": 1806.1567, "plate-slide-back-side": 1833.7033, "plate-slide-side": 1748.304,
+    "push": 1791.2247, "push-back": 1564.7233, "push-wall": 1746.7047, "reach": 1905.1067,
+    "reach-wall": 1863.1053, "shelf-place": 1513.3307, "soccer": 1706.2247, "stick-pull": 1551.368,
+    "stick-push": 1629.2633, "sweep": 1560.82, "sweep-into": 1815.9427, "window-close": 1559.3093,
+    "window-open": 1717.4207,
+    "ball_in_cup-catch": 1000.0, "cartpole-balance": 993.194, "cartpole-swingup": 857.492,
+    "cheetah-run": 451.274, "finger-spin": 987.0, "finger-turn_easy": 1000.0, "finger-turn_hard": 1000.0,
+    "fish-upright": 999.433, "hopper-stand": 975.575, "pendulum-swingup": 1000.0,
+    "point_mass-easy": 998.373, "reacher-easy": 1000.0, "reacher-hard": 1000.0, "walker-run": 513.464,
+    "walker-stand": 999.82, "walker-walk": 982.159,
+}
+
+
+class UserError(Exception):
+    """Bad input. The scripts print it as one line, without a traceback, and exit with code 2."""
+
+
+def run_main(main) -> None:
+    """Run a stage's `main()`; bad input ends as one clear line instead of a traceback."""
+    try:
+        main()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Task names
+
+ALL_TASKS = SUITES["mt50"] + SUITES["dmc16"]
+_ALIASES = {re.sub(r"-v[0-9]$", "", t).replace("_", "-"): t for t in ALL_TASKS}
+
+
+def canonical_task(name: str) -> str:
+    """'hammer', 'hammer-v2', 'hammer-v3' -> 'hammer-v3'; 'cheetah_run', 'cheetah-run' -> 'cheetah-run'."""
+    key = re.sub(r"[-_]v[0-9]$", "", name.strip().lower()).replace("_", "-")
+    if key not in _ALIASES:
+        raise UserError(f"unknown task {name!r}; valid tasks: {', '.join(ALL_TASKS)}")
+    return _ALIASES[key]
+
+
+def resolve_tasks(suite: str | None = None, tasks: str | None = None) -> list[str]:
+    """A suite ('mt40', 'mt40+dmc10') or a comma-separated task list -> canonical task names."""
+    if bool(suite) == bool(tasks):
+        raise UserError("give exactly one of --suite and --tasks")
+    if tasks:
+        return [canonical_task(t) for t in tasks.split(",") if t.strip()]
+    names = []
+    for s in suite.lower().split("+"):
+        if s not in SUITES:
+            raise UserError(f"unknown suite {s!r}; valid suites: {', '.join(SUITES)} (join with '+')")
+        names += SUITES[s]
+    return names
+
+
+def domain_of(task: str) -> str:
+    return "metaworld" if task.endswith("-v3") else "dmcontrol"
+
+
+def base_name(task: str) -> str:
+    """The paper's name without the Meta-World version: the key of the constant tables above."""
+    return task[:-3] if task.endswith("-v3") else task
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    domain: str
+    obs_dim: int            # raw observation size (what the dataset stores)
+    act_dim: int
+    state_index: tuple      # where each raw observation dim sits in the 204-dim unified state
+    obs_keys: tuple         # DMControl: observation-dict keys in order (empty for Meta-World)
+
+    @property
+    def reward_scale(self) -> float:
+        return REWARD_SCALE[self.domain]
+
+    @property
+    def max_steps(self) -> int:
+        return EPISODE_STEPS[self.domain]
+
+
+@functools.lru_cache(maxsize=None)
+def task_spec(task: str) -> TaskSpec:
+    task = canonical_task(task)
+    if domain_of(task) == "metaworld":
+        return TaskSpec(task, "metaworld", 39, 4, tuple(range(39)), ())
+    from dm_control import suite
+    dom, name = task.split("-", 1)
+    spec = suite.load(dom, name).observation_spec()
+    index, keys = [], []
+    for key, arr in spec.items():
+        start, width = UNIFIED_LAYOUT[key]
+        size = int(np.prod(arr.shape))
+        assert size <= width, (task, key)
+        index += range(start, start + size)
+        keys.append(key)
+    act_dim = suite.load(dom, name).action_spec().shape[0]
+    return TaskSpec(task, "dmcontrol", len(index), act_dim, tuple(index), tuple(keys))
+
+
+def to_unified(spec: TaskSpec, raw: np.ndarray) -> np.ndarray:
+    """Raw observations (..., obs_dim) -> unified states (..., 204), zero where the task has no data."""
+    out = np.zeros(raw.shape[:-1] + (STATE_DIM,), np.float32)
+    out[..., spec.state_index] = raw
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Environments: reset() -> (obs, info); step(a) -> (obs, reward, terminated, truncated, info)
+
+class MetaWorldEnv:
+    """A Meta-World v3 task; object and goal positions are re-drawn at every reset (goal observable)."""
+
+    def __init__(self, task: str, seed: int = 0):
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+        self.spec = task_spec(task)
+        env = ALL_V3_ENVIRONMENTS[self.spec.name]()
+        env._partially_observable = False   # the MT benchmarks' setting: the goal is part of the state
+        env.__dict__.pop("sawyer_observation_space", None)  # cached while the goal was hidden: it clips
+        env._freeze_rand_vec = False        # new object/goal positions every episode ...
+        env.seeded_rand_vec = True          # ... drawn from the env's own seeded generator
+        env._set_task_called = True
+        env.max_path_length = self.spec.max_steps   # the paper's 200-step episodes
+        env.seed(seed)
+        self.env = env
+
+    def reset(self):
+        obs, info = self.env.reset()
+        return to_unified(self.spec, obs), info
+
+    def step(self, action):
+        obs, reward, _, truncated, info = self.env.step(np.clip(action[: self.spec.act_dim], -1, 1))
+        info["success"] = bool(info["success"])
+        return to_unified(self.spec, obs), float(reward), False, bool(truncated), info
+
+
+class DMControlEnv:
+    """A dm_control suite task with action repeat 1 and 1000-step episodes."""
+
+    def __init__(self, task: str, seed: int = 0):
+        from dm_control import suite
+        self.spec = task_spec(task)
+        dom, name = self.spec.name.split("-", 1)
+        self.env = suite.load(dom, name, task_kwargs={"random": seed})
+
+    def _obs(self, ts) -> np.ndarray:
+        raw = np.concatenate([np.asarray(ts.observation[k], np.float32).ravel() for k in self.spec.obs_keys])
+        return to_unified(self.spec, raw)
+
+    def reset(self):
+        return self._obs(self.env.reset()), {}
+
+    def step(self, action):
+        ts = self.env.step(np.clip(action[: self.spec.act_dim], -1, 1))
+        terminated = ts.last() and ts.discount == 0.0   # none of our 16 tasks terminates early
+        return self._obs(ts), float(ts.reward), bool(terminated), ts.last() and not terminated, {}
+
+
+def make_env(task: str, seed: int = 0):
+    """A gymnasium-style environment whose observations are float32 204-dim unified states."""
+    spec = task_spec(task)
+    return (MetaWorldEnv if spec.domain == "metaworld" else DMControlEnv)(spec.name, seed)
+
+
+class VecEnv:
+    """Steps many environments (any mix of tasks) as one batch, one episode each.
+
+    Actions come as one (n, 6) array, padded beyond each task's action dims. An environment whose
+    episode has ended stays done: its reward is 0 and its observation repeats, so a caller can keep
+    stepping the whole batch until `all(done)` (Meta-World ends at 200 steps, DMControl at 1000).
+    """
+
+    def __init__(self, tasks: list[str], seed: int = 0):
+        self.envs = [make_env(t, seed + i) for i, t in enumerate(tasks)]
+        self.specs = [e.spec for e in self.envs]
+        self.act_dims = np.array([s.act_dim for s in self.specs])
+
+    def reset(self) -> np.ndarray:
+        n = len(self.envs)
+        self.done = np.zeros(n, bool)
+        self.returns, self.success, self.lengths = np.zeros(n), np.zeros(n, bool), np.zeros(n, int)
+        self.obs = np.stack([e.reset()[0] for e in self.envs])
+        return self.obs.copy()
+
+    def step(self, actions: np.ndarray):
+        rewards = np.zeros(len(self.envs), np.float32)
+        for i in np.flatnonzero(~self.done):
+            obs, r, term, trunc, info = self.envs[i].step(actions[i])
+            self.obs[i], rewards[i] = obs, r
+            self.returns[i] += r
+            self.lengths[i] += 1
+            self.success[i] |= info.get("success", False)   # success = any step with info["success"]
+            self.done[i] = term or trunc
+        return self.obs.copy(), rewards, self.done.copy()
+
+
+# ----------------------------------------------------------------------------------------------------
+# Progress with an ETA (stderr, at most once a second)
+
+class Progress:
+    def __init__(self, total: int, label: str = "", unit: str = "steps"):
+        self.total, self.label, self.unit = total, label, unit
+        self.start = self.last = time.time()
+        self.done0 = None
+
+    def update(self, done: int, extra: str = "", force: bool = False):
+        now = time.time()
+        if self.done0 is None:
+            self.done0 = done  # resumed runs: the rate counts only this process's work
+        if not force and now - self.last < 1.0 and done < self.total:
+            return
+        self.last = now
+        rate = (done - self.done0) / max(now - self.start, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 1e6 else "?"
+        print(f"\r{self.label} {done}/{self.total} ({100 * done / max(self.total, 1):.0f}%) "
+              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr, flush=True)
+        if done >= self.total:
+            print(file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The dataset format (DESIGN section 4)
+
+ARRAYS = {  # file -> dtype
+    "observations": np.float32, "actions": np.float32, "rewards": np.float32, "episode_ends": np.int64,
+}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def episode_stats(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+    """Per-episode returns from the flat reward array (one vectorized pass)."""
+    csum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
+    return csum[episode_ends] - csum[np.concatenate([[0], episode_ends[:-1]])]
+
+
+def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
+    """Write one task's dataset to `folder/<domain>/<task>/` atomically: into a temporary folder that is
+    renamed only when complete, so a killed run never leaves a complete-looking dataset behind."""
+    spec = task_spec(task)
+    final = Path(folder) / spec.domain / spec.name
+    tmp = final.parent / f".{spec.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    meta = {"task": spec.name, "domain": spec.domain, "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}
+    for name, dtype in ARRAYS.items():
+        np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype))
+    returns = episode_stats(arrays["rewards"], arrays["episode_ends"])
+    meta.update(episodes=len(returns), transitions=len(arrays["rewards"]),
+                return_mean=float(returns.mean()), return_max=float(returns.max()),
+                return_min=float(returns.min()), return_std=float(returns.std()))
+    meta.update(info)
+    meta["sha256"] = {f"{n}.npy": _sha256(tmp / f"{n}.npy") for n in ARRAYS}
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+    if final.exists():
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    return final
+
+
+def is_complete(folder: Path, task: str) -> bool:
+    spec = task_spec(task)
+    return (Path(folder) / spec.domain / spec.name / "meta.json").exists()
+
+
+class Dataset:
+    """One task's dataset, memory-mapped. `sample` draws context windows by index arithmetic."""
+
+    def __init__(self, path: Path, meta: dict, arrays: dict):
+        self.path, self.meta = path, meta
+        self.spec = task_spec(meta["task"])
+        self.observations, self.actions = arrays["observations"], arrays["actions"]
+        self.rewards, self.episode_ends = arrays["rewards"], arrays["episode_ends"]
+        self.episode_starts = np.concatenate([[0], self.episode_ends[:-1]])
+        # Prefix sums of rewards (float64): RTG_t = sum of rewards from t to the episode's end.
+        self._csum = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
+
+    def __len__(self):
+        return len(self.rewards)
+
+    @property
+    def target_return(self) -> float:
+        """What acting conditions on: the maximum return in the dataset (appendix 'Pre-training')."""
+        if self.meta.get("collector") == "import":
+            return PAPER_TARGET_RETURN[base_name(self.spec.name)]
+        return float(self.meta["return_max"])
+
+    def sample(self, n: int, context: int, rng: np.random.Generator) -> dict:
+        """n windows of `context` consecutive timesteps, uniform over every window that lies inside one
+        episode. Rewards and RTGs are divided by the domain's reward scale (section 2.3); states are
+        padded to 204 dims and actions to 6 (padding is 0; `act_dim` says how many are real)."""
+        valid = self.episode_ends - self.episode_starts - context + 1      # window starts per episode
+        cum = np.cumsum(valid)
+        u = rng.integers(0, cum[-1], size=n)
+        ep = np.searchsorted(cum, u, side="right")
+        start = self.episode_starts[ep] + u - (cum[ep] - valid[ep])
+        idx = start[:, None] + np.arange(context)                            # (n, context)
+        obs, act = self.observations[idx], self.actions[idx]   # memmap gather: (n, context, dim)
+        scale = self.spec.reward_scale
+        actions = np.zeros((n, context, MAX_ACT_DIM), np.float32)
+        actions[..., : self.spec.act_dim] = act
+        end = self.episode_ends[ep][:, None]
+        return {
+            "states": to_unified(self.spec, obs),
+            "actions": actions,
+            "rewards": self.rewards[idx] / scale,
+            "rtg": ((self._csum[end] - self._csum[idx]) / scale).astype(np.float32),
+            "timesteps": idx - self.episode_starts[ep][:, None],
+            "act_dim": np.full(n, self.spec.act_dim),
+        }
+
+
+def load_dataset(path, verify: bool = True) -> Dataset:
+    """Memory-map one task's dataset folder and check it. Any failed check raises a UserError that names
+    the file and what is wrong. `verify` also hashes every array and scans the values (reads it all once)."""
+    path = Path(path)
+    if not (path / "meta.json").exists():
+        what = "no dataset" if not path.exists() else "an incomplete dataset (no meta.json)"
+        raise UserError(f"{path}: {what}; make it with `python collect.py --tasks {path.name} --out "
+                        f"{path.parent.parent}` or import the authors' data with `--import`")
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+        spec = task_spec(meta["task"])
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise UserError(f"{path / 'meta.json'}: corrupt ({e}); delete the folder and collect it again")
+    arrays = {}
+    for name, dtype in ARRAYS.items():
+        f = path / f"{name}.npy"
+        try:
+            arrays[name] = np.load(f, mmap_mode="r")
+        except (OSError, ValueError, EOFError) as e:
+            raise UserError(f"{f}: unreadable or truncated ({e}); delete the folder and collect it again")
+        if arrays[name].dtype != dtype:
+            raise UserError(f"{f}: dtype {arrays[name].dtype}, expected {np.dtype(dtype).name}")
+    n = len(arrays["rewards"])
+    shapes = {"observations": (n, spec.obs_dim), "actions": (n, spec.act_dim), "rewards": (n,)}
+    for name, shape in shapes.items():
+        if arrays[name].shape != shape:
+            raise UserError(f"{path / name}.npy: shape {arrays[name].shape}, expected {shape} for {spec.name}")
+    ends = arrays["episode_ends"]
+    if ends.ndim != 1 or len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
+        raise UserError(f"{path}/episode_ends.npy: must be strictly increasing episode end indices ending at {n}")
+    if verify:
+        for name in ARRAYS:
+            f = path / f"{name}.npy"
+            if meta.get("sha256", {}).get(f.name) != _sha256(f):
+                raise UserError(f"{f}: sha256 does not match meta.json (the file changed or is corrupt); "
+                                "collect it again")
+        chunk = 1 << 20
+        for name in ("observations", "actions", "rewards"):
+            for i in range(0, n, chunk):
+                block = np.asarray(arrays[name][i: i + chunk])
+                if not np.isfinite(block).all():
+                    raise UserError(f"{path / name}.npy: non-finite values near row {i}")
+                if name == "actions" and np.abs(block).max(initial=0) > 1.0:
+                    raise UserError(f"{path}/actions.npy: actions outside [-1, 1] near row {i}")
+    return Dataset(path, meta, arrays)
+
+
+def normalized_score(task: str, score: float, meta: dict | None = None) -> float:
+    """DMControl's data-normalized score (score - random) / (data mean - random) (appendix 'Environments').
+    The random reference is the paper's random-policy return (a property of the task; `--policy random`
+    measures it); the data mean is the dataset's own when we collected it, the paper's for imported data."""
+    random, data_mean = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))]
+    if meta is not None and meta.get("collector") != "import":
+        data_mean = meta["return_mean"]
+    return (score - random) / (data_mean - random)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Collectors. Each returns the arrays of the dataset format plus the settings to record in meta.json.
+
+def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | None = None) -> dict:
+    """Run `episodes` full episodes of `policy(obs, episode) -> action` and record every transition
+    (s_t, a_t, r_t). Observations are stored raw (unpadded), as the dataset format asks."""
+    env, spec = make_env(task, seed), task_spec(task)
+    T = spec.max_steps
+    obs_buf = np.zeros((episodes * T, spec.obs_dim), np.float32)
+    act_buf = np.zeros((episodes * T, spec.act_dim), np.float32)
+    rew_buf = np.zeros(episodes * T, np.float32)
+    ends, successes, n = [], [], 0
+    for ep in range(episodes):
+        obs, _ = env.reset()
+        success, done = False, False
+        while not done:
+            a = np.clip(policy(obs, ep), -1.0, 1.0)
+            obs_buf[n], act_buf[n] = obs[list(spec.state_index)], a
+            obs, rew_buf[n], term, trunc, info = env.step(a)
+            success |= info.get("success", False)
+            done, n = term or trunc, n + 1
+        ends.append(n)
+        successes.append(success)
+        if progress:
+            progress.update(n)
+    out = {"observations": obs_buf[:n], "actions": act_buf[:n], "rewards": rew_buf[:n],
+           "episode_ends": np.array(ends, np.int64)}
+    if spec.domain == "metaworld":
+        out["success_rate"] = float(np.mean(successes))
+    return out
+
+
+def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[dict, dict]:
+    rng, act_dim = np.random.default_rng(seed), task_spec(task).act_dim
+    data = rollout(task, episodes, seed, lambda obs, ep: rng.uniform(-1, 1, act_dim), progress)
+    return data, {"collector": "random"}
+
+
+def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0, noise_end: float = 0.0,
+                     progress=None) -> tuple[dict, dict]:
+    """Meta-World's scripted expert, epsilon-random: with probability eps a step takes a uniform random
+    action. eps falls linearly from `noise_start` (first episode) to `noise_end` (last), so the dataset
+    mixes random to expert behaviour like a SAC replay buffer does."""
+    spec = task_spec(task)
+    if spec.domain != "metaworld":
+        raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; use sac or random")
+    import warnings
+    from metaworld.policies import ENV_POLICY_MAP
+    warnings.filterwarnings("ignore", message="Constant.*may be too high")  # metaworld's experts warn
+    expert, rng = ENV_POLICY_MAP[spec.name](), np.random.default_rng(seed)
+    eps = np.linspace(noise_start, noise_end, episodes) if episodes > 1 else np.array([noise_end])
+
+    def policy(obs, ep):
+        if rng.random() < eps[ep]:
+            return rng.uniform(-1, 1, spec.act_dim)
+        return expert.get_action(obs[: spec.obs_dim].astype(np.float64))
+
+    data = rollout(task, episodes, seed, policy, progress)
+    return data, {"collector": "scripted", "noise_start": noise_start, "noise_end": noise_end}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Import of the authors' released datasets
+
+def _read_arrays(f: Path, allow_pickle: bool):
+    if f.suffix == ".pkl":
+        if not allow_pickle:
+            raise UserError(f"{f}: a .pkl file can run code when it is loaded; pass --allow-pickle "
+                            "only if you trust its source")
+        import pickle
+        with open(f, "rb") as fh:
+            return pickle.load(fh)
+    if f.suffix in (".hdf5", ".h5"):
+        import h5py
+        with h5py.File(f, "r") as h:
+            return {k: h[k][()] for k in h.keys()}
+    with np.load(f, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _pick(d: dict, f: Path, *names):
+    for n in names:
+        if n in d:
+            return np.asarray(d[n])
+    raise UserError(f"{f}: no {' or '.join(names)} array (has {', '.join(d)})")
+
+
+def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
+    """Convert the authors' layouts into ours: a folder of per-trajectory files (`states`, `actions`,
+    `rewards`, `dones`) named after its task, or one file per task holding a flat replay buffer
+    (`observations`, `next_observations`, `actions`, `rewards`, `dones`), named like `cartpole_balance.npz`."""
+    src = Path(src)
+    if not src.exists():
+        raise UserError(f"{src}: no such file or folder to import")
+    files = [src] if src.is_file() else sorted(
+        p for p in src.rglob("*") if p.suffix in (".npz", ".hdf5", ".h5", ".pkl"))
+    if not files:
+        raise UserError(f"{src}: no .npz, .hdf5 or .pkl files to import")
+    episodes: dict[str, list] = {}   # task -> list of (obs, act, rew, dones)
+    for f in files:
+        data = _read_arrays(f, allow_pickle)
+        trajs = data if isinstance(data, list) else [data]
+        for d in trajs:
+            flat = "observations" in d   # a replay buffer: the file names the task
+            task = canonical_task(f.stem if flat else f.parent.name)
+            obs = _pick(d, f, "observations", "states")
+            dones = _pick(d, f, "dones", "terminals")
+            episodes.setdefault(task, []).append(
+                (obs, _pick(d, f, "actions"), _pick(d, f, "rewards"), dones.astype(bool), flat))
+    written = []
+    for task, parts in episodes.items():
+        spec = task_spec(task)
+        obs = np.concatenate([p[0] for p in parts]).astype(np.float32)
+        if obs.ndim != 2 or obs.shape[1] not in (spec.obs_dim, STATE_DIM):
+            raise UserError(f"{task}: observations of shape {obs.shape}, expected (N, {spec.obs_dim}) or "
+                            f"(N, {STATE_DIM})")
+        if obs.shape[1] == STATE_DIM:   # already unified: keep the task's own dims
+            obs = obs[:, list(spec.state_index)]
+        act = np.concatenate([p[1].reshape(len(p[1]), -1)[:, : spec.act_dim] for p in parts]).astype(np.float32)
+        rew = np.concatenate([p[2].reshape(-1) for p in parts]).astype(np.float32)
+        ends, offset = [], 0
+        for o, _, _, dones, flat in parts:
+            n = len(o)
+            if not flat:
+                e = [n]                               # one file, one trajectory
+            elif dones.any():
+                e = list(np.flatnonzero(dones) + 1)
+            elif n % spec.max_steps == 0:             # time-limit ends are often not marked as done
+                e = list(range(spec.max_steps, n + 1, spec.max_steps))
+            else:
+                raise UserError(f"{task}: no episode ends (dones) and {n} transitions are not whole "
+                                f"{spec.max_steps}-step episodes")
+            if e[-1] != n:
+                e.append(n)
+            ends += [offset + x for x in e]
+            offset += n
+        if np.abs(act).max() > 1.0 + 1e-6:
+            raise UserError(f"{task}: imported actions outside [-1, 1]")
+        data = {"observations": obs, "actions": np.clip(act, -1, 1), "rewards": rew,
+                "episode_ends": np.array(ends, np.int64)}
+        written.append(write_dataset(out, task, data, {"collector": "import", "source": str(src)}))
+        print(f"imported {task}: {len(rew)} transitions, {len(ends)} episodes -> {written[-1]}")
+    return written
+
+
+# ----------------------------------------------------------------------------------------------------
+
+def summary_table(out: Path, tasks: list[str]) -> str:
+    """A Markdown table of the datasets' statistics (from meta.json)."""
+    rows = ["| task | episodes | transitions | return mean | return max | success rate | normalized |",
+            "|---|---|---|---|---|---|---|"]
+    for t in tasks:
+        spec = task_spec(t)
+        p = Path(out) / spec.domain / spec.name / "meta.json"
+        if not p.exists():
+            continue
+        m = json.loads(p.read_text())
+        sr = f"{m['success_rate']:.2f}" if "success_rate" in m else "-"
+        ns = f"{normalized_score(t, m['return_mean'], {'collector': 'import'}):.2f}" if spec.domain == "dmcontrol" else "-"
+        rows.append(f"| {t} | {m['episodes']} | {m['transitions']} | {m['return_mean']:.1f} | "
+                    f"{m['return_max']:.1f} | {sr} | {ns} |")
+    return "\n".join(rows)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", help=f"one of {', '.join(SUITES)}, or several joined with '+'")
+    p.add_argument("--tasks", help="comma-separated task names, e.g. hammer-v3,cheetah-run")
+    p.add_argument("--policy", choices=["sac", "scripted", "random"], default="scripted")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per task (scripted, random)")
+    p.add_argument("--steps", type=int, default=None, help="environment steps per task (sac)")
+    p.add_argument("--noise-start", type=float, default=1.0, help="scripted: random-action rate, first episode")
+    p.add_argument("--noise-end", type=float, default=0.0, help="scripted: random-action rate, last episode")
+    p.add_argument("--out", default="data", help="dataset root: writes OUT/<domain>/<task>/")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--import", dest="import_path", help="convert the authors' released data at this path")
+    p.add_argument("--allow-pickle", action="store_true", help="import .pkl files (they can run code)")
+    p.add_argument("--check", action="store_true", help="validate every dataset under --out (sha256, shapes, "
+                   "values) and print their table")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    if args.check:
+        folders = sorted(m.parent for m in out.glob("*/*/meta.json"))
+        if not folders:
+            raise UserError(f"{out}: no datasets found (expected {out}/<domain>/<task>/meta.json)")
+        print(summary_table(out, [load_dataset(f).spec.name for f in folders]))
+        return
+    if args.import_path:
+        import_datasets(args.import_path, out, args.allow_pickle)
+        return
+    tasks = resolve_tasks(args.suite, args.tasks)
+    if args.policy == "scripted":
+        bad = [t for t in tasks if domain_of(t) != "metaworld"]
+        if bad:
+            raise UserError(f"--policy scripted has experts for Meta-World only, not {', '.join(bad)}")
+    for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs: never complete, safe to remove
+        shutil.rmtree(d, ignore_errors=True)
+    for i, task in enumerate(tasks):
+        if is_complete(out, task):
+            print(f"[{i + 1}/{len(tasks)}] {task}: complete, skipped", file=sys.stderr)
+            continue
+        spec = task_spec(task)
+        label = f"[{i + 1}/{len(tasks)}] {task}"
+        t0 = time.time()
+        if args.policy == "sac":
+            data, info = collect_sac(task, args.steps, args.seed, out, label)
+        else:
+            prog = Progress(args.episodes * spec.max_steps, label)
+            if args.policy == "random":
+                data, info = collect_random(task, args.episodes, args.seed, prog)
+            else:
+                data, info = collect_scripted(task, args.episodes, args.seed, args.noise_start,
+                                              args.noise_end, prog)
+        info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
+        if "success_rate" in data:
+            info["success_rate"] = data.pop("success_rate")
+        write_dataset(out, task, data, info)
+    print(summary_table(out, tasks))
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,160 @@
+import os
+import sys
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from model import MDDT, SIZES, Config, MinMaxTokenizer, config_for, n_params  # noqa: E402
+
+torch.set_num_threads(1)  # shared 2-core machine; tiny models do not need more
+
+
+def batch(cfg, B=4, T=5, act_dims=(1, 2, 4, 6), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    act_dims = torch.tensor([act_dims[i % len(act_dims)] for i in range(B)])
+    return dict(
+        states=torch.randn(B, T, cfg.state_dim, generator=g),
+        actions=torch.rand(B, T, cfg.act_dim, generator=g) * 2 - 1,
+        rewards=torch.rand(B, T, generator=g),
+        rtg=torch.rand(B, T, generator=g) * 10,
+        timesteps=torch.randint(0, cfg.max_timestep - T, (B, 1), generator=g) + torch.arange(T),
+        act_mask=torch.arange(cfg.act_dim) < act_dims[:, None],
+    )
+
+
+def tiny(**kw):
+    torch.manual_seed(0)
+    return MDDT(config_for("tiny", **kw)).eval()
+
+
+def test_tokenizer_round_trip():
+    tok = MinMaxTokenizer(64)
+    a = torch.cat([torch.linspace(-1, 1, 10001), torch.tensor([-1.0, 1.0])])
+    bins = tok.encode(a)
+    assert bins.min() == 0 and bins.max() == 63
+    assert (tok.decode(bins) - a).abs().max() <= tok.width / 2 + 1e-6
+    assert torch.equal(tok.encode(tok.decode(torch.arange(64))), torch.arange(64))  # centres are stable
+    assert torch.equal(tok.encode(torch.tensor([-5.0, 5.0])), torch.tensor([0, 63]))  # clipped
+
+
+@pytest.mark.parametrize("field,t,idx", [("states", 2, (0, 2, 5)), ("rtg", 3, (0, 3)),
+                                         ("actions", 1, (0, 1, 3)), ("rewards", 2, (0, 2))])
+def test_causal(field, t, idx):
+    """Changing token i never changes hidden states before i, in any layer, and changes token i."""
+    model = tiny()
+    b = batch(model.cfg, act_dims=(6,))
+    pos = 9 * t + {"states": 0, "rtg": 1, "actions": 2 + idx[-1], "rewards": 8}[field]
+    _, h0 = model(**b, return_hidden=True)
+    b[field] = b[field].clone()
+    v = b[field][idx]
+    b[field][idx] = (-0.9 if v > 0 else 0.9) if field == "actions" else v + 0.7  # actions: another bin
+    _, h1 = model(**b, return_hidden=True)
+    for a, c in zip(h0, h1):
+        assert torch.equal(a[0, :pos], c[0, :pos])
+        assert not torch.allclose(a[0, pos], c[0, pos])
+        assert torch.equal(a[1:], c[1:])  # samples are independent
+
+
+@pytest.mark.parametrize("head", ["ce", "mse"])
+@pytest.mark.parametrize("hook", [None, "prompt", "prefix"])
+@pytest.mark.parametrize("T", [5, 2, 1])
+def test_kv_cache_matches_full_recompute(head, hook, T):
+    model = tiny(action_head=head)
+    cfg, B = model.cfg, 8
+    b = batch(cfg, B=B, T=T)
+    hd = cfg.n_embd // cfg.n_head
+    kw = {}
+    if hook == "prompt":
+        kw["prompt"] = torch.randn(B, 3, cfg.n_embd)
+    if hook == "prefix":  # a prefix in the first layer only, as in prefix-tuning
+        kv = (torch.randn(B, cfg.n_head, 4, hd), torch.randn(B, cfg.n_head, 4, hd))
+        kw["prefix"] = [kv] + [None] * (cfg.n_layer - 1)
+    a1, l1 = model.act(**b, **kw, return_logits=True)
+    a2, l2 = model.act_reference(**b, **kw, return_logits=True)
+    assert l1.shape[:2] == (B, 6)
+    torch.testing.assert_close(l1, l2, atol=1e-5, rtol=1e-5)
+    if head == "ce":
+        assert torch.equal(a1, a2)  # same bins, so bit-identical actions
+    else:
+        torch.testing.assert_close(a1, a2, atol=1e-5, rtol=1e-5)
+    assert torch.equal(a1[~b["act_mask"]], torch.zeros_like(a1[~b["act_mask"]]))  # padded dims are 0
+    assert (a1.abs() <= 1).all()
+
+
+def test_act_stops_at_largest_act_dim():
+    model = tiny()
+    b = batch(model.cfg, act_dims=(1, 2))
+    a, logits = model.act(**b, return_logits=True)
+    assert logits.shape[1] == 2 and (a[:, 2:] == 0).all()
+
+
+def test_padded_dims_carry_no_loss():
+    model = tiny()
+    model.train(False)
+    b = batch(model.cfg)
+    pred = model(**b).detach().requires_grad_()
+    loss = model.loss(pred, b["actions"], b["act_mask"])
+    loss.backward()
+    pad = ~b["act_mask"][:, None, :].expand(-1, 5, -1)
+    assert (pred.grad[pad] == 0).all() and (pred.grad[~pad] != 0).any()
+    # other targets and logits in the padded dims leave the loss unchanged
+    actions, pred2 = b["actions"].clone(), pred.detach().clone()
+    actions[pad] = -actions[pad]
+    pred2[pad] = torch.randn_like(pred2[pad]) * 10
+    assert torch.equal(model.loss(pred2, actions, b["act_mask"]), loss.detach())
+    # and padded action inputs (PAD tokens) do not change the model's output either
+    assert torch.equal(model(**{**b, "actions": actions}), pred.detach())
+
+
+def test_mod_hook_is_per_sample_lora():
+    """mod[name] = (A, B) adds x A B for each sample: the same as changing that sample's weight."""
+    model = tiny()
+    b = batch(model.cfg, B=2)
+    d, r = model.cfg.n_embd, 3
+    A, Bm = torch.randn(2, d, r) * 0.1, torch.randn(2, r, d) * 0.1
+    Bm[1] = 0  # sample 1 is not modulated
+    out = model(**b, mod={"blocks.0.attn.q": (A, Bm)})
+    base = model(**b)
+    with torch.no_grad():
+        model.blocks[0].attn.q.weight += (A[0] @ Bm[0]).T
+    ref = model(**b)
+    torch.testing.assert_close(out[0], ref[0], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out[1], base[1], atol=1e-6, rtol=1e-6)
+    assert not torch.allclose(out[0], base[0])
+
+
+def test_tiny_model_overfits():
+    torch.manual_seed(0)
+    model = MDDT(config_for("tiny", dropout=0.0))
+    b = batch(model.cfg, B=8)
+    opt = model.configure_optimizer(weight_decay=0.0, lr=3e-3)
+    first = model.loss(model(**b), b["actions"], b["act_mask"]).item()
+    for _ in range(150):
+        loss = model.loss(model(**b), b["actions"], b["act_mask"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert first > 3.5 and loss.item() < first / 10, (first, loss.item())
+
+
+def test_optimizer_groups():
+    model = tiny()
+    opt = model.configure_optimizer()
+    decay, no_decay = opt.param_groups
+    assert all(p.dim() == 2 for p in decay["params"])
+    ids = lambda g: {id(p) for p in g["params"]}
+    assert id(model.time_emb.weight) in ids(no_decay) and id(model.state_emb.weight) in ids(decay)
+    assert sum(p.numel() for g in opt.param_groups for p in g["params"]) == n_params(model)
+
+
+@pytest.mark.parametrize("size,paper", [("40M", 40e6), ("58M", 58e6), ("102M", 102e6), ("200M", 200e6)])
+def test_paper_sizes(size, paper):
+    assert abs(n_params(config_for(size)) / paper - 1) < 0.15
+
+
+def test_unknown_size_lists_valid_names():
+    with pytest.raises(ValueError, match="tiny"):
+        config_for("huge")
+    assert set(SIZES) >= {"tiny", "small", "40M", "58M", "102M", "200M"}
+    assert n_params(Config()) == n_params(MDDT(Config()))
