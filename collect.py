@@ -168,6 +168,10 @@ class TaskSpec:
     def max_steps(self) -> int:
         return EPISODE_STEPS[self.domain]
 
+    @functools.cached_property
+    def index(self) -> np.ndarray:   # state_index as an array, for fancy indexing
+        return np.array(self.state_index)
+
 
 @functools.lru_cache(maxsize=None)
 def task_spec(task: str) -> TaskSpec:
@@ -191,7 +195,7 @@ def task_spec(task: str) -> TaskSpec:
 def to_unified(spec: TaskSpec, raw: np.ndarray) -> np.ndarray:
     """Raw observations (..., obs_dim) -> unified states (..., 204), zero where the task has no data."""
     out = np.zeros(raw.shape[:-1] + (STATE_DIM,), np.float32)
-    out[..., spec.state_index] = raw
+    out[..., spec.index] = raw
     return out
 
 
@@ -214,14 +218,20 @@ class MetaWorldEnv:
         env.seed(seed)
         self.env = env
 
+    @staticmethod
+    def _obs(obs) -> np.ndarray:
+        out = np.zeros(STATE_DIM, np.float32)
+        out[:39] = obs   # Meta-World's 39 dims are the unified state's first 39
+        return out
+
     def reset(self):
         obs, info = self.env.reset()
-        return to_unified(self.spec, obs), info
+        return self._obs(obs), info
 
     def step(self, action):
         obs, reward, _, truncated, info = self.env.step(np.clip(action[: self.spec.act_dim], -1, 1))
         info["success"] = bool(info["success"])
-        return to_unified(self.spec, obs), float(reward), False, bool(truncated), info
+        return self._obs(obs), float(reward), False, bool(truncated), info
 
 
 class DMControlEnv:
@@ -232,10 +242,16 @@ class DMControlEnv:
         self.spec = task_spec(task)
         dom, name = self.spec.name.split("-", 1)
         self.env = suite.load(dom, name, task_kwargs={"random": seed})
+        # each observation key fills one contiguous slice of the unified state
+        starts = [UNIFIED_LAYOUT[k][0] for k in self.spec.obs_keys]
+        self.slices = [(k, slice(s, s + int(np.prod(v.shape)))) for k, s, v in
+                       zip(self.spec.obs_keys, starts, self.env.observation_spec().values())]
 
     def _obs(self, ts) -> np.ndarray:
-        raw = np.concatenate([np.asarray(ts.observation[k], np.float32).ravel() for k in self.spec.obs_keys])
-        return to_unified(self.spec, raw)
+        out = np.zeros(STATE_DIM, np.float32)
+        for key, sl in self.slices:
+            out[sl] = np.ravel(ts.observation[key])
+        return out
 
     def reset(self):
         return self._obs(self.env.reset()), {}
@@ -475,13 +491,13 @@ def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | No
     obs_buf = np.zeros((episodes * T, spec.obs_dim), np.float32)
     act_buf = np.zeros((episodes * T, spec.act_dim), np.float32)
     rew_buf = np.zeros(episodes * T, np.float32)
-    ends, successes, n = [], [], 0
+    ends, successes, n, index = [], [], 0, spec.index
     for ep in range(episodes):
         obs, _ = env.reset()
         success, done = False, False
         while not done:
             a = np.clip(policy(obs, ep), -1.0, 1.0)
-            obs_buf[n], act_buf[n] = obs[list(spec.state_index)], a
+            obs_buf[n], act_buf[n] = obs[index], a
             obs, rew_buf[n], term, trunc, info = env.step(a)
             success |= info.get("success", False)
             done, n = term or trunc, n + 1
@@ -581,7 +597,7 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
             raise UserError(f"{task}: observations of shape {obs.shape}, expected (N, {spec.obs_dim}) or "
                             f"(N, {STATE_DIM})")
         if obs.shape[1] == STATE_DIM:   # already unified: keep the task's own dims
-            obs = obs[:, list(spec.state_index)]
+            obs = obs[:, spec.index]
         act = np.concatenate([p[1].reshape(len(p[1]), -1)[:, : spec.act_dim] for p in parts]).astype(np.float32)
         rew = np.concatenate([p[2].reshape(-1) for p in parts]).astype(np.float32)
         ends, offset = [], 0
@@ -612,9 +628,10 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
 # ----------------------------------------------------------------------------------------------------
 
 def summary_table(out: Path, tasks: list[str]) -> str:
-    """A Markdown table of the datasets' statistics (from meta.json)."""
-    rows = ["| task | episodes | transitions | return mean | return max | success rate | normalized |",
-            "|---|---|---|---|---|---|---|"]
+    """A Markdown table of the datasets' statistics (from meta.json), with the paper's random-policy
+    return and the score normalized by the paper's constants for DMControl."""
+    rows = ["| task | episodes | transitions | return mean | return max | success rate | paper random "
+            "return | normalized (paper constants) |", "|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         spec = task_spec(t)
         p = Path(out) / spec.domain / spec.name / "meta.json"
@@ -622,9 +639,12 @@ def summary_table(out: Path, tasks: list[str]) -> str:
             continue
         m = json.loads(p.read_text())
         sr = f"{m['success_rate']:.2f}" if "success_rate" in m else "-"
-        ns = f"{normalized_score(t, m['return_mean'], {'collector': 'import'}):.2f}" if spec.domain == "dmcontrol" else "-"
+        rnd, ns = "-", "-"
+        if spec.domain == "dmcontrol":
+            rnd = f"{DMC_RANDOM_AND_DATA_MEAN[t][0]:.1f}"
+            ns = f"{normalized_score(t, m['return_mean'], {'collector': 'import'}):.2f}"
         rows.append(f"| {t} | {m['episodes']} | {m['transitions']} | {m['return_mean']:.1f} | "
-                    f"{m['return_max']:.1f} | {sr} | {ns} |")
+                    f"{m['return_max']:.1f} | {sr} | {rnd} | {ns} |")
     return "\n".join(rows)
 
 
