@@ -2,8 +2,12 @@
 
 One timestep is 9 tokens: state, RTG, 6 action tokens, reward; a context of 5 timesteps is 45 tokens.
 The token before action token j (the RTG token for j = 1) predicts j's bin; acting decodes the task's
-action dims one at a time with a KV cache. Imports nothing from the project: later stages (LoRA,
-(IA)3, prompts, prefixes, the L2M pool) plug into the hooks documented on `MDDT.forward`.
+action dims one at a time with a KV cache. Imports nothing from the project.
+
+Below the model: every fine-tuning method of sections 3.2-3.3 (LoRA, (IA)3, adapters, prompt-tuning,
+prefix-tuning, P-tuning v2) and the two pools (the L2P prompt pool, the L2M modulation pool). Each is an
+nn.Module called as `kwargs, aux = method(model, batch)`, giving the prompt / prefix / mod arguments of
+`MDDT.forward` and `MDDT.act`; the MDDT itself is never changed.
 """
 import math
 from dataclasses import dataclass
@@ -63,21 +67,18 @@ def config_for(size, **overrides):
 
 
 class Linear(nn.Linear):
-    """nn.Linear with a per-sample modulation hook, for the L2M pool (section 2.2; LoRA is eq. 1).
+    """nn.Linear with a per-sample hook, the one mechanism every weight-modulating method uses.
 
-    `mod` maps this layer's name (e.g. 'blocks.0.attn.q') to either (A, B) with A (Bsz, in, r) and
-    B (Bsz, r, out), adding x A B per sample (LoRA; fold any scale into B), or a callable
-    f(layer, x, y) -> y for anything else (e.g. per-sample (IA)3 scaling of y, or of the input x via
-    layer.weight). One batched pass over all samples, no loop.
+    `mod` maps this layer's name (e.g. 'blocks.0.attn.q') to a callable m(layer, x) -> y that replaces
+    this layer's forward: it computes the frozen map as F.linear(x, layer.weight, layer.bias) and changes
+    its input or output (LoRA eq. 1, (IA)3, adapters). Tensors inside m may carry a leading batch dim,
+    so every sample of a batch can be modulated differently in one pass (the L2M pool, section 2.2).
     """
     name = ""  # set by MDDT.__init__
 
     def forward(self, x, mod=None):
-        y = super().forward(x)
         m = mod.get(self.name) if mod else None
-        if m is None:
-            return y
-        return m(self, x, y) if callable(m) else y + (x @ m[0]) @ m[1]
+        return super().forward(x) if m is None else m(self, x)
 
 
 class Attention(nn.Module):
@@ -307,3 +308,316 @@ def n_params(model_or_cfg):
         with torch.device("meta"):
             model_or_cfg = MDDT(model_or_cfg)
     return sum(p.numel() for p in model_or_cfg.parameters())
+
+
+# ---- fine-tuning methods (section 3.2, appendices 'Methods', 'Single-Task Fine-Tuning') --------------
+# A method is called as `kwargs, aux = method(model, batch, task=None)`: kwargs go to model(**batch, **kwargs)
+# and model.act(**batch, **kwargs); aux holds the pools' extra loss term and selected keys ({} otherwise).
+# Only the method's parameters train (model.requires_grad_(False)); ft, ft-head and ft-last+head need no
+# method, just requires_grad on the right part of the model. Every method here is position-wise or
+# prepends fixed keys and values, so the KV cache of `act` stays exact.
+
+LORA_TARGETS = {"q": "attn.q", "k": "attn.k", "v": "attn.v", "proj": "attn.proj",  # name -> layer in a block
+                "fc": "mlp.fc", "mlp_proj": "mlp.proj"}
+
+
+def lora_hook(A, B):
+    """LoRA, eq. 1, h = W x + B A x, written for row vectors: x W + (x A) B. A (in, r) and B (r, out) shared
+    by all samples, or per sample A (Bsz, in, r), B (Bsz, r, out); fold the scale alpha / r into B."""
+    return lambda layer, x: F.linear(x, layer.weight, layer.bias) + (x @ A) @ B
+
+
+def scale_output(s):  # (IA)3 on keys and values
+    return lambda layer, x: F.linear(x, layer.weight, layer.bias) * s
+
+
+def scale_input(s):  # (IA)3 on the MLP's inner activation = the input of mlp.proj
+    return lambda layer, x: F.linear(x * s, layer.weight, layer.bias)
+
+
+class LoRA(nn.Module):
+    """LoRA (Hu et al. 2021, eq. 1) of rank r on `targets` in every block, scaled by alpha / r.
+
+    Holds n sets of matrices: n = 1 for single-task fine-tuning; the L2M pool keeps one set per key.
+    Default targets: query, value and the MLP (section 2.2). The authors' code modulates the MLP's
+    'activation' with a 4d x 4d low-rank map on fc's output, h + h A B = x (W + W A B): a rank-r update
+    of fc, the family LoRA on fc gives with r (d + 4d) instead of r (4d + 4d) parameters; we use that.
+    """
+
+    def __init__(self, cfg, rank=8, alpha=None, targets=("q", "v", "fc"), n=1):
+        super().__init__()
+        bad = set(targets) - set(LORA_TARGETS)
+        if bad:
+            raise ValueError(f"unknown LoRA targets {sorted(bad)}; choose from {', '.join(LORA_TARGETS)}")
+        d, self.n_layer = cfg.n_embd, cfg.n_layer
+        self.scale = (alpha or 2 * rank) / rank  # the authors' code: alpha = 2r, so rank sweeps keep the scale
+        self.A, self.B = nn.ParameterDict(), nn.ParameterDict()
+        for t in targets:
+            fan_in, fan_out = 4 * d if t == "mlp_proj" else d, 4 * d if t == "fc" else d
+            # A normal, B zero: no modulation at the start (section 2.2); std 1/sqrt(in), loralib's scale
+            self.A[t] = nn.Parameter(torch.randn(n, cfg.n_layer, fan_in, rank) / math.sqrt(fan_in))
+            self.B[t] = nn.Parameter(torch.zeros(n, cfg.n_layer, rank, fan_out))
+
+    def mod(self, idx=None, keep=None):
+        """Linear hooks: set 0 for every sample (idx None), or set idx[b] for sample b (idx (Bsz,) long),
+        gathered in one index_select; keep (Bsz,) bool False = leave that sample unmodulated."""
+        out = {}
+        for t in self.A:
+            A, B = self.A[t], self.B[t]
+            if idx is None:
+                A, B = A[0], B[0] * self.scale  # (n_layer, in, r): broadcast over the batch
+            else:
+                s = self.scale if keep is None else self.scale * keep.view(-1, 1, 1, 1)
+                A, B = A.index_select(0, idx), B.index_select(0, idx) * s  # (Bsz, n_layer, in, r)
+            for layer in range(self.n_layer):
+                out[f"blocks.{layer}.{LORA_TARGETS[t]}"] = lora_hook(A[..., layer, :, :], B[..., layer, :, :])
+        return out
+
+    def forward(self, model=None, batch=None, task=None):
+        return dict(mod=self.mod()), {}
+
+
+class IA3(nn.Module):
+    """(IA)3 (Liu et al. 2022): learned vectors scaling the keys, the values and the MLP's inner activation
+    (after GELU), initialised to one, so the model is unchanged at the start. n sets as in LoRA."""
+
+    def __init__(self, cfg, n=1):
+        super().__init__()
+        self.n_layer = cfg.n_layer
+        self.k = nn.Parameter(torch.ones(n, cfg.n_layer, cfg.n_embd))
+        self.v = nn.Parameter(torch.ones(n, cfg.n_layer, cfg.n_embd))
+        self.ff = nn.Parameter(torch.ones(n, cfg.n_layer, 4 * cfg.n_embd))
+
+    def mod(self, idx=None, keep=None):
+        """As LoRA.mod."""
+        def pick(p):  # -> (n_layer, dim) shared, or (Bsz, 1, n_layer, dim) per sample (1: every token)
+            if idx is None:
+                return p[0]
+            p = p.index_select(0, idx)[:, None]
+            return p if keep is None else torch.where(keep.view(-1, 1, 1, 1), p, 1.0)
+        k, v, ff = pick(self.k), pick(self.v), pick(self.ff)
+        out = {}
+        for layer in range(self.n_layer):
+            out[f"blocks.{layer}.attn.k"] = scale_output(k[..., layer, :])
+            out[f"blocks.{layer}.attn.v"] = scale_output(v[..., layer, :])
+            out[f"blocks.{layer}.mlp.proj"] = scale_input(ff[..., layer, :])
+        return out
+
+    def forward(self, model=None, batch=None, task=None):
+        return dict(mod=self.mod()), {}
+
+
+class Adapter(nn.Module):
+    """Houlsby et al. 2019: down-projection, nonlinearity (GELU, the trunk's), up-projection and a skip
+    connection. A Linear hook on a sublayer's output projection: it acts before the residual add (and the
+    sublayer's dropout). The up-projection starts at zero: the identity at the start."""
+
+    def __init__(self, d, bottleneck):
+        super().__init__()
+        self.down, self.up = nn.Linear(d, bottleneck), nn.Linear(bottleneck, d)
+        nn.init.normal_(self.down.weight, 0.0, 0.02)
+        nn.init.zeros_(self.down.bias)
+        nn.init.zeros_(self.up.weight)
+        nn.init.zeros_(self.up.bias)
+
+    def forward(self, layer, x):
+        y = F.linear(x, layer.weight, layer.bias)
+        return y + self.up(F.gelu(self.down(y)))
+
+
+class Adapters(nn.Module):
+    """Two adapters per block, after the attention and after the MLP sublayer (appendix 'Methods'),
+    bottleneck d / reduction, reduction 16 (appendix 'Single-Task Fine-Tuning')."""
+
+    def __init__(self, cfg, reduction=16):
+        super().__init__()
+        self.names = [f"blocks.{i}.{s}" for i in range(cfg.n_layer) for s in ("attn.proj", "mlp.proj")]
+        self.adapters = nn.ModuleList(Adapter(cfg.n_embd, max(cfg.n_embd // reduction, 1)) for _ in self.names)
+
+    def forward(self, model=None, batch=None, task=None):
+        return dict(mod=dict(zip(self.names, self.adapters))), {}
+
+
+class Prompt(nn.Module):
+    """n learned prompts of `length` tokens (n = 1 single-task; the L2P pool keeps one per key), used as
+    input tokens (PromptTuning), key/value prefixes of the first layer (PrefixTuning) or of every layer
+    (PTuningV2). Initialised N(0, 0.02), the scale the model's own embeddings start from.
+    Prompt dropout (0.2, appendix): prompt tokens pass the model's embedding dropout like every input token
+    (MDDT.trunk; keep the model in train mode), so only prefixes, which enter attention directly, get their own.
+    """
+    where = "input"  # 'input': prompt tokens; 'first' / 'every': key/value prefixes of the first / every layer
+
+    def __init__(self, cfg, length=25, n=1, dropout=0.2):
+        super().__init__()
+        self.n_layer, self.n_head = cfg.n_layer, cfg.n_head
+        layers = {"input": 0, "first": 1, "every": cfg.n_layer}[self.where]
+        shape = (n, length, cfg.n_embd) if not layers else (n, layers, 2, length, cfg.n_embd)  # 2: key, value
+        self.p = nn.Parameter(torch.randn(shape) * 0.02)
+        self.drop = nn.Dropout(dropout if layers else 0.0)
+
+    def tokens(self, idx):
+        """idx (B, k) prompt indices -> forward kwargs with the k prompts concatenated (k * length tokens)."""
+        p = self.drop(self.p[idx])  # (B, k, length, d) or (B, k, layers, 2, length, d)
+        if p.dim() == 4:
+            return dict(prompt=p.flatten(1, 2))
+        B, k, layers, _, length, d = p.shape
+        p = p.permute(2, 3, 0, 1, 4, 5).reshape(layers, 2, B, k * length, self.n_head, d // self.n_head)
+        p = p.transpose(3, 4)  # (layers, key/value, B, n_head, k * length, head_dim)
+        return dict(prefix=[(p[i, 0], p[i, 1]) for i in range(layers)] + [None] * (self.n_layer - layers))
+
+    def forward(self, model, batch, task=None):
+        idx = torch.zeros(batch["states"].shape[0], 1, dtype=torch.long, device=self.p.device)
+        return self.tokens(idx), {}
+
+
+class PromptTuning(Prompt):  # Lester et al. 2021: learned tokens prepended to the input
+    where = "input"
+
+
+class PrefixTuning(Prompt):  # Li & Liang 2021: learned key/value prefixes, first layer only (appendix 'Methods')
+    where = "first"
+
+
+class PTuningV2(Prompt):  # Liu et al. 2021: key/value prefixes in every layer
+    where = "every"
+
+
+# ---- pools: L2P (Wang et al. 2022) and L2M (section 2.2, appendix 'Continual Fine-Tuning') --------------
+QUERY_SLOTS = {"state": [0], "rtg": [1], "action": list(range(2, 8)), "reward": [8]}  # places in a timestep
+
+
+class KeyPool(nn.Module):
+    """Learned keys, the query and key selection that the L2P prompt pool and the L2M modulation pool share.
+
+    Query q_t (eq. 2): mean over the last `history` timesteps of the `token` tokens ('state', the paper's;
+    'rtg', 'action', 'reward' or '+'-joined, e.g. 'state+rtg') of the frozen model at `layer` (0: the
+    embedding layer, i: block i's output; appendix 'Query Representation Ablations'). Keys >= size are
+    'identity' keys: they mean no modulation (task-agnostic retention, section 3.3).
+    Training loop: add aux['loss'] to the CE, call update_counts(aux['idx']) every step and freeze_counts()
+    at the end of each task; the pool's own train()/eval() switches the count penalty.
+    """
+
+    def __init__(self, cfg, size, top_k=1, lam=0.5, token="state", layer=0, history=None, n_identity=0, keys=True):
+        super().__init__()
+        bad = set(token.split("+")) - set(QUERY_SLOTS)
+        if bad or not 0 <= layer <= cfg.n_layer:
+            raise ValueError(f"query token must join {', '.join(QUERY_SLOTS)} with '+', layer be 0..{cfg.n_layer}")
+        self.size, self.top_k, self.lam, self.layer = size, top_k, lam, layer
+        self.history = history or cfg.context
+        self.slots = [s for t in token.split("+") for s in QUERY_SLOTS[t]]
+        K = size + n_identity
+        self.keys = nn.Parameter(torch.empty(K, cfg.n_embd).uniform_(-1, 1)) if keys else None  # U(-1, 1)
+        self.register_buffer("identity", torch.arange(K) >= size)
+        self.register_buffer("counts", torch.zeros(K))  # n(k_i), selections while training (update_counts)
+        self.register_buffer("frozen", torch.zeros(K))  # n(k_i) at the end of the previous task (freeze_counts)
+
+    @torch.no_grad()  # stopgrad(q_t), eq. 4: the query comes from the frozen model and trains nothing
+    def query(self, model, batch):
+        B, T = batch["timesteps"].shape
+        if self.layer == 0:
+            # the embedding layer without the timestep embedding (the authors' code keeps it): route by which
+            # task the states show, not by how far into the episode they are
+            x = model.embed(**batch).view(B, T, TOKENS_PER_STEP, -1)
+            x = x - model.time_emb(batch["timesteps"])[:, :, None]
+        else:  # one extra pass of the frozen model, unmodulated and without dropout
+            was_training = model.training
+            x = model.eval()(**batch, return_hidden=True)[1][self.layer].view(B, T, TOKENS_PER_STEP, -1)
+            model.train(was_training)
+        w = torch.zeros(T, TOKENS_PER_STEP, device=x.device)
+        w[-self.history:, self.slots] = 1
+        w[-1, 2:] = 0  # the last step's actions and reward: the targets in training, unknown while acting
+        return (x * w[..., None]).sum((1, 2)) / w.sum().clamp(min=1)
+
+    def select(self, q, among=None):
+        """(B, top_k) indices of the best keys by cosine similarity; while training divided by the selection
+        counts up to the previous task (eq. 3) so a new task takes fresh keys; acting: similarity alone.
+        among: the keys that compete: 'tasks' (default while training), 'identity' (training the identity
+        keys on pre-training data), 'all' (default while acting)."""
+        with torch.autocast(q.device.type, enabled=False):  # a discrete choice: keep bf16 out of it
+            sim = F.normalize(q.float(), dim=-1) @ F.normalize(self.keys.float(), dim=-1).T  # (B, K)
+        if self.training:
+            # as the authors' code, shift the cosine to [0, 1] first: a negative similarity would gain from a
+            # large count; n + 1 keeps never-selected keys finite and still ranked by similarity
+            sim = (1 + sim) / 2 / (1 + self.frozen)
+        among = among or ("tasks" if self.training else "all")
+        allowed = {"tasks": ~self.identity, "identity": self.identity, "all": torch.ones_like(self.identity)}[among]
+        return sim.masked_fill(~allowed, -math.inf).topk(self.top_k, dim=-1).indices
+
+    def route(self, model, batch, among=None):
+        q = self.query(model, batch)
+        idx = self.select(q, among)
+        # pull the selected keys toward the query: L2P's surrogate loss, the key term of eq. 4 (lambda 0.5);
+        # 1 - cos has the gradient of -cos and reads as a distance
+        cos = F.cosine_similarity(q[:, None], self.keys[idx], dim=-1)  # (B, top_k)
+        return idx, dict(loss=self.lam * (1 - cos).sum(1).mean(), idx=idx)
+
+    @torch.no_grad()
+    def update_counts(self, idx):
+        self.counts += torch.bincount(idx.flatten(), minlength=len(self.counts))
+
+    def freeze_counts(self):  # end of a task: its selections penalise the keys from the next task on
+        self.frozen.copy_(self.counts)
+
+
+class ModulationPool(KeyPool):
+    """L2M (section 2.2): `size` keys (30), each with its own modulator, LoRA matrices (kind 'lora', rank 8,
+    on `targets` of every block) or (IA)3 vectors ('ia3', appendix 'Alternative Modulators'). Each sample
+    is modulated by its best key's modulator (eq. 3); a batch may mix modulators, all in one pass.
+    oracle: L2M-oracle, the modulator is the task index (pass task; size = number of tasks; no keys).
+    n_identity: extra keys meaning 'no modulation' (task-agnostic retention): train them on pre-training
+    data with among='identity' (only the key loss reaches them); acting, all keys compete.
+    """
+
+    def __init__(self, cfg, size=30, kind="lora", rank=8, alpha=None, targets=("q", "v", "fc"), oracle=False,
+                 n_identity=0, **query):
+        super().__init__(cfg, size, n_identity=n_identity, keys=not oracle, **query)
+        if kind not in ("lora", "ia3"):
+            raise ValueError(f"modulator kind must be 'lora' or 'ia3', not {kind!r}")
+        self.oracle = oracle
+        self.modulators = LoRA(cfg, rank, alpha, targets, n=size) if kind == "lora" else IA3(cfg, n=size)
+
+    def forward(self, model, batch, task=None, among=None):
+        """-> (dict(mod=...), aux): aux['loss'] the key term of eq. 4, aux['idx'] (B, 1) the selected keys."""
+        if self.oracle:
+            if task is None:
+                raise ValueError("l2m-oracle routes by the task index: pass task, a (B,) long tensor")
+            idx, aux = task[:, None], dict(idx=task[:, None])
+        else:
+            idx, aux = self.route(model, batch, among)
+        j = idx[:, 0]
+        return dict(mod=self.modulators.mod(j.clamp(max=self.size - 1), keep=~self.identity[j])), aux
+
+
+class PromptPool(KeyPool):
+    """L2P, the paper's baseline (section 3.3): `size` keys (100), each with a prompt of `length` tokens (5);
+    a sample uses the concatenated prompts of its top_k keys (5 x 5 = 25 tokens) as prompt-tuning tokens
+    (kind 'pt': L2P-PT, the original L2P), first-layer prefixes ('pret') or every-layer prefixes ('pv2')."""
+
+    def __init__(self, cfg, kind="pt", size=100, length=5, top_k=5, dropout=0.2, **query):
+        super().__init__(cfg, size, top_k=top_k, **query)
+        kinds = {"pt": PromptTuning, "pret": PrefixTuning, "pv2": PTuningV2}
+        if kind not in kinds:
+            raise ValueError(f"L2P kind must be one of {', '.join(kinds)}, not {kind!r}")
+        self.prompts = kinds[kind](cfg, length, n=size, dropout=dropout)
+
+    def forward(self, model, batch, task=None):
+        idx, aux = self.route(model, batch)
+        return self.prompts.tokens(idx), aux
+
+
+METHODS = {  # name -> constructor(cfg, **options); the names finetune.py and continual.py accept
+    "lora": LoRA, "ia3": IA3, "adapters": Adapters,
+    "prompt-tuning": PromptTuning, "prefix-tuning": PrefixTuning, "p-tuning-v2": PTuningV2,
+    "l2p-pt": lambda cfg, **kw: PromptPool(cfg, "pt", **kw),
+    "l2p-pret": lambda cfg, **kw: PromptPool(cfg, "pret", **kw),
+    "l2p-pv2": lambda cfg, **kw: PromptPool(cfg, "pv2", **kw),
+    "l2m": ModulationPool,
+    "l2m-oracle": lambda cfg, n_tasks, **kw: ModulationPool(cfg, n_tasks, oracle=True, **kw),
+}
+
+
+def trainable_params(model, method=None):
+    """-> (trainable, total): the model's parameters with requires_grad plus all of the method's, and base +
+    method. trainable / total is the fraction of parameters trained (section 3.2, Figure 'params vs score')."""
+    extra = sum(p.numel() for p in method.parameters()) if method is not None else 0
+    return sum(p.numel() for p in model.parameters() if p.requires_grad) + extra, n_params(model) + extra

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from model import MDDT, SIZES, Config, MinMaxTokenizer, config_for, n_params  # noqa: E402
+from model import MDDT, SIZES, Config, MinMaxTokenizer, config_for, lora_hook, n_params  # noqa: E402
 
 torch.set_num_threads(1)  # shared 2-core machine; tiny models do not need more
 
@@ -108,13 +108,13 @@ def test_padded_dims_carry_no_loss():
 
 
 def test_mod_hook_is_per_sample_lora():
-    """mod[name] = (A, B) adds x A B for each sample: the same as changing that sample's weight."""
+    """mod[name] = lora_hook(A, B) adds x A B for each sample: the same as changing that sample's weight."""
     model = tiny()
     b = batch(model.cfg, B=2)
     d, r = model.cfg.n_embd, 3
     A, Bm = torch.randn(2, d, r) * 0.1, torch.randn(2, r, d) * 0.1
     Bm[1] = 0  # sample 1 is not modulated
-    out = model(**b, mod={"blocks.0.attn.q": (A, Bm)})
+    out = model(**b, mod={"blocks.0.attn.q": lora_hook(A, Bm)})
     base = model(**b)
     with torch.no_grad():
         model.blocks[0].attn.q.weight += (A[0] @ Bm[0]).T
