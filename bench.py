@@ -5,7 +5,8 @@
     python bench.py --only data,sac
 
 Sections: `env` (our environment code and scripted collection vs raw simulator stepping), `data`
-(sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC updates/s).
+(sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC updates/s at the
+paper's network widths).
 """
 import argparse
 import json
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 import collect
 
@@ -99,7 +101,40 @@ def bench_data(n=10_000_000, batch=1024, context=5):
                 "sample_ms": 1000 / per_s, "windows_per_s": per_s * batch}
 
 
-SECTIONS = {"env": bench_env, "data": bench_data}
+def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool = False, bf16: bool = True,
+              threads: int = 1, obs_dim: int = 39, act_dim: int = 4, warmup: int = 10) -> float:
+    """SAC updates per second on random data (Meta-World sizes); compile and warm-up not timed."""
+    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16, threads=threads)
+    agent = collect.SAC(obs_dim, act_dim, cfg, seed=0)
+    g = torch.Generator().manual_seed(0)
+    batches = [(torch.randn(batch, obs_dim, generator=g), torch.rand(batch, act_dim, generator=g) * 2 - 1,
+                torch.randn(batch, generator=g), torch.randn(batch, obs_dim, generator=g),
+                (torch.rand(batch, generator=g) < 0.01).float()) for _ in range(4)]
+    for i in range(warmup):
+        out = agent.update(*batches[i % 4])
+    out["critic_loss"].item()
+    t0 = time.perf_counter()
+    for i in range(n):
+        out = agent.update(*batches[i % 4])
+    out["critic_loss"].item()
+    return n / (time.perf_counter() - t0)
+
+
+def bench_sac():
+    """SAC updates/s at batch 256 for the paper's Meta-World (256 wide) and DMControl (1024 wide) networks:
+    a plain eager fp32 update vs compiled, and compiled with bf16 hidden layers (collect.py's default)."""
+    out = {}
+    for hidden in (256, 1024):
+        n = 200 if hidden == 256 else 40
+        for name, kw in (("eager_fp32", dict(compile=False, bf16=False)), ("compiled_fp32", dict(compile=True, bf16=False)),
+                         ("compiled_bf16", dict(compile=True, bf16=True))):
+            out[f"{hidden}_{name}_updates_per_s"] = sac_updates_per_s(hidden, n=n, **kw)
+        out[f"{hidden}_speedup_compiled_bf16_vs_eager_fp32"] = (out[f"{hidden}_compiled_bf16_updates_per_s"]
+                                                               / out[f"{hidden}_eager_fp32_updates_per_s"])
+    return out
+
+
+SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac}
 
 
 def main():

@@ -21,16 +21,19 @@ import argparse
 import functools
 import hashlib
 import json
+import math
 import os
 import re
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering: don't look for a display
 import numpy as np
+import torch
+import torch.nn.functional as F
 
 # ----------------------------------------------------------------------------------------------------
 # Facts from the paper and the authors' release (appendix 'Environments', 'MDDT', 'Dataset')
@@ -228,6 +231,12 @@ class MetaWorldEnv:
         obs, info = self.env.reset()
         return self._obs(obs), info
 
+    def get_rng_state(self):  # object and goal positions come from here: for exact resumes
+        return self.env.np_random.bit_generator.state
+
+    def set_rng_state(self, state):
+        self.env.np_random.bit_generator.state = state
+
     def step(self, action):
         obs, reward, _, truncated, info = self.env.step(np.clip(action[: self.spec.act_dim], -1, 1))
         info["success"] = bool(info["success"])
@@ -255,6 +264,14 @@ class DMControlEnv:
 
     def reset(self):
         return self._obs(self.env.reset()), {}
+
+    def get_rng_state(self):  # the task's initial-state randomness: for exact resumes
+        kind, key, pos, has_gauss, gauss = self.env.task.random.get_state()
+        return {"key": torch.from_numpy(key.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "gauss": gauss}
+
+    def set_rng_state(self, s):
+        self.env.task.random.set_state(("MT19937", s["key"].numpy().astype(np.uint32), s["pos"],
+                                        s["has_gauss"], s["gauss"]))
 
     def step(self, action):
         ts = self.env.step(np.clip(action[: self.spec.act_dim], -1, 1))
@@ -475,8 +492,8 @@ def normalized_score(task: str, score: float, meta: dict | None = None) -> float
     The random reference is the paper's random-policy return (a property of the task; `--policy random`
     measures it); the data mean is the dataset's own when we collected it, the paper's for imported data."""
     random, data_mean = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))]
-    if meta is not None and meta.get("collector") != "import":
-        data_mean = meta["return_mean"]
+    if meta is not None and meta.get("collector") != "import" and meta["return_mean"] > random:
+        data_mean = meta["return_mean"]  # (a dataset no better than random has no scale: the paper's then)
     return (score - random) / (data_mean - random)
 
 
@@ -539,6 +556,515 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
 
     data = rollout(task, episodes, seed, policy, progress)
     return data, {"collector": "scripted", "noise_start": noise_start, "noise_end": noise_end}
+
+
+# ----------------------------------------------------------------------------------------------------
+# SAC, the paper's data collector (appendix 'Dataset'): one expert per task, trained online; its whole
+# replay buffer (random to expert behaviour) is the dataset.
+#
+# * The networks of Continual World (Wolczyk et al. 2021) for actor and critic: "4 linear layers with
+#   256 neurons, LayerNorm after the first layer, LeakyReLU activations" with slope 0.01; 1024 neurons
+#   for DMControl. The authors' code (ml-jku/L2M `create_cwnet`, net_arch [256, 256, 256]) makes that
+#   3 hidden layers + the output layer, Linear-LayerNorm-Tanh, (Linear-LeakyReLU(0.01)) x 2, Linear:
+#   a Tanh after the LayerNorm, as in Continual World (`ln_act="leaky_relu"`: the sentence literally).
+# * Everything else at stable-baselines3's SAC defaults: Adam 3e-4, batch 256, gamma 0.99, tau 0.005
+#   after every gradient step, automatic entropy tuning (alpha from 1.0, target entropy -act_dim), twin
+#   critics, tanh-squashed Gaussian with log_std in [-20, 2], 100 random steps first; only termination
+#   stops bootstrapping. Meta-World: 50 gradient steps after every 50 environment steps; DMControl: 1.
+# * Speed: the networks are plain functions of weight tensors, the twin critics one ensemble (a leading
+#   dimension of 2: one batched matmul per layer for both), gradients from torch.func.grad, Adam and the
+#   Polyak update `_foreach` ops. So one update is one pure function that torch.compile turns into a
+#   single graph of fused loops; `bf16` runs the hidden h x h matmuls in bfloat16 (AMX) while the first
+#   and last layers, losses, master weights and Adam stay fp32. bench.py measures the update.
+
+@dataclass
+class SACConfig:
+    """Paper defaults for Meta-World; `SACConfig.dmcontrol()` gives DMControl's."""
+    hidden: int = 256              # 1024 for DMControl
+    n_hidden: int = 3              # hidden layers; + the output layer = the paper's "4 linear layers"
+    ln_act: str = "tanh"           # activation after the first layer's LayerNorm (authors' code: Tanh)
+    leaky_slope: float = 0.01      # LeakyReLU slope of the other hidden layers (paper: 0.01; CW: 0.2)
+    lr: float = 3e-4               # Adam, for actor, critics and entropy coefficient (SB3 default)
+    batch_size: int = 256
+    gamma: float = 0.99
+    tau: float = 0.005             # Polyak coefficient; target synced after every gradient step
+    init_alpha: float = 1.0        # SB3 ent_coef="auto" starts at 1.0
+    target_entropy: float | None = None   # None: -act_dim (SB3 "auto")
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    learning_starts: int = 100     # uniformly random actions for the first 100 steps (SB3 default)
+    update_every: int = 50         # environment steps between training phases (SB3 train_freq)
+    gradient_steps: int = 50       # gradient steps per phase: Meta-World 50 every 50, DMControl 1 every 1
+    # speed knobs: how fast the update runs, not what it computes (bf16: up to rounding)
+    compile: bool = True           # torch.compile the update: ~40 s once (a few s with inductor's cache)
+    bf16: bool = True              # bfloat16 matmuls in the hidden h x h layers (False: all fp32, as SB3)
+    threads: int = 1               # torch intra-op threads (1: run one process per core instead)
+
+    @classmethod
+    def metaworld(cls, **kw) -> "SACConfig":
+        return cls(**kw)
+
+    @classmethod
+    def dmcontrol(cls, **kw) -> "SACConfig":
+        return cls(**{"hidden": 1024, "update_every": 1, "gradient_steps": 1, **kw})
+
+
+# ----------------------------------------------------------------------------------------------------
+# Networks: n independent MLPs evaluated at once; weights (n, fan_in, fan_out), activations (n, B, dim)
+
+def init_mlp(n: int, inp: int, out: int, cfg: SACConfig, gen: torch.Generator) -> dict:
+    """Weights of n MLPs inp -> hidden x n_hidden -> out, initialised like nn.Linear / nn.LayerNorm."""
+    def linear(fan_in, fan_out):
+        bound = 1 / math.sqrt(fan_in)       # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+        return ((torch.rand(n, fan_in, fan_out, generator=gen) * 2 - 1) * bound,
+                (torch.rand(n, 1, fan_out, generator=gen) * 2 - 1) * bound)
+    h = cfg.hidden
+    p = {}
+    p["in_w"], p["in_b"] = linear(inp, h)
+    p["ln_w"], p["ln_b"] = torch.ones(n, 1, h), torch.zeros(n, 1, h)
+    for i in range(cfg.n_hidden - 1):
+        p[f"h{i}_w"], p[f"h{i}_b"] = linear(h, h)
+    p["out_w"], p["out_b"] = linear(h, out)
+    return p
+
+
+def _tanh(x: torch.Tensor) -> torch.Tensor:
+    """tanh; when compiled written as 1 - 2 / (exp(2x) + 1), the same function, for which inductor's
+    CPU code is ~3x faster than for torch.tanh (measured: 82 vs 246 us on 2x256x256)."""
+    return 1 - 2 / (torch.exp(2 * x) + 1) if torch.compiler.is_compiling() else torch.tanh(x)
+
+
+def mlp(p: dict, x: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
+    """x (n, B, inp) -> (n, B, out): Linear-LayerNorm-act, (Linear-LeakyReLU) x (n_hidden - 1), Linear.
+
+    The hidden h x h layers run in the dtype of their weights (see `lowp`); the first layer (small,
+    raw observations) and the output layer (Q-values, action means) always in float32.
+    """
+    x = torch.baddbmm(p["in_b"], x, p["in_w"])
+    x = torch.addcmul(p["ln_b"], F.layer_norm(x, x.shape[-1:]), p["ln_w"])
+    x = _tanh(x) if cfg.ln_act == "tanh" else F.leaky_relu(x, cfg.leaky_slope)
+    for i in range(cfg.n_hidden - 1):
+        w = p[f"h{i}_w"]
+        x = F.leaky_relu(torch.baddbmm(p[f"h{i}_b"], x.to(w.dtype), w), cfg.leaky_slope)
+    return torch.baddbmm(p["out_b"], x.float(), p["out_w"])
+
+
+def lowp(p: dict, cfg: SACConfig) -> dict:
+    """The weights the forward pass uses: the hidden h x h layers cast to bf16 when cfg.bf16."""
+    if not cfg.bf16:
+        return p
+    return {k: v.to(torch.bfloat16) if k[0] == "h" else v for k, v in p.items()}
+
+
+def _refresh(lp: dict, p: dict) -> None:
+    """Copy updated fp32 weights into their low-precision copies (nothing to do in fp32)."""
+    keys = [k for k in p if lp[k] is not p[k]]
+    if keys:
+        torch._foreach_copy_([lp[k] for k in keys], [p[k] for k in keys])
+
+
+def policy(p: dict, obs: torch.Tensor, cfg: SACConfig, noise: torch.Tensor | None):
+    """Tanh-squashed Gaussian (SB3's SquashedDiagGaussianDistribution).
+
+    obs (B, obs_dim); noise (B, act_dim) standard normal, or None for the deterministic action.
+    Returns (action in [-1, 1], log-probability of it or None).
+    """
+    mu, log_std = mlp(p, obs[None], cfg)[0].chunk(2, dim=-1)
+    if noise is None:
+        return torch.tanh(mu), None
+    log_std = log_std.clamp(cfg.log_std_min, cfg.log_std_max)
+    u = mu + noise * log_std.exp()
+    a = torch.tanh(u)
+    # Gaussian log-density of u minus log|da/du| (SB3's formula, with its epsilon 1e-6)
+    logp = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    logp = logp - torch.log(1 - a.pow(2) + 1e-6).sum(-1)
+    return a, logp
+
+
+def twin_q(p: dict, obs: torch.Tensor, act: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
+    """Both critics at once: (B, obs_dim), (B, act_dim) -> (2, B) Q-values."""
+    x = torch.cat([obs, act], -1)
+    return mlp(p, x.expand(2, *x.shape), cfg).squeeze(-1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Adam (torch.optim.Adam's arithmetic, SB3's defaults) on lists of tensors
+
+class Adam:
+    def __init__(self, params: list, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
+        self.params, self.lr, self.betas, self.eps = params, lr, betas, eps
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        # beta1^t and beta2^t as running products in tensors: no recompiles as t grows, and no
+        # per-element pow in the fused kernel
+        self.beta_pows, self._betas = torch.ones(2), torch.tensor(betas)
+
+    def step(self, grads: list) -> None:
+        b1, b2 = self.betas
+        grads = [g.float() for g in grads]                 # bf16 weight gradients -> fp32
+        self.beta_pows.mul_(self._betas)
+        bc1, bc2 = (1 - self.beta_pows).unbind(0)          # bias corrections 1 - beta^t
+        torch._foreach_lerp_(self.m, grads, 1 - b1)        # m = b1 m + (1 - b1) g
+        torch._foreach_mul_(self.v, b2)
+        torch._foreach_addcmul_(self.v, grads, grads, value=1 - b2)   # v = b2 v + (1 - b2) g^2
+        denom = torch._foreach_div(torch._foreach_sqrt(self.v), bc2.sqrt())
+        torch._foreach_add_(denom, self.eps)
+        update = torch._foreach_div(self.m, denom)
+        torch._foreach_mul_(update, self.lr / bc1)
+        torch._foreach_sub_(self.params, update)           # p -= lr/bc1 m / (sqrt(v/bc2) + eps)
+
+    def state_dict(self) -> dict:
+        return {"m": self.m, "v": self.v, "beta_pows": self.beta_pows}
+
+    def load_state_dict(self, state: dict) -> None:
+        torch._foreach_copy_(self.m, state["m"])
+        torch._foreach_copy_(self.v, state["v"])
+        self.beta_pows.copy_(state["beta_pows"])
+
+
+# ----------------------------------------------------------------------------------------------------
+# The agent
+
+def _clone(x):
+    if isinstance(x, torch.Tensor):
+        return x.clone()
+    if isinstance(x, (dict, list)):
+        return {k: _clone(v) for k, v in x.items()} if isinstance(x, dict) else [_clone(v) for v in x]
+    return x
+
+
+class SAC:
+    """Soft Actor-Critic as stable-baselines3 runs it (same losses, same order of the updates)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig = SACConfig(), seed: int = 0):
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(seed)                              # the policy noise stream
+        gen = torch.Generator().manual_seed(seed)
+        self.cfg, self.obs_dim, self.act_dim = cfg, obs_dim, act_dim
+        self.actor = init_mlp(1, obs_dim, 2 * act_dim, cfg, gen)   # -> mean and log_std
+        self.critic = init_mlp(2, obs_dim + act_dim, 1, cfg, gen)
+        self.critic_target = {k: v.clone() for k, v in self.critic.items()}
+        self.log_alpha = torch.tensor(math.log(cfg.init_alpha))
+        self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
+        # SB3 has separate Adams for actor and entropy coefficient with the same settings; Adam is
+        # per-parameter, so one Adam over both changes nothing.
+        self.critic_opt = Adam(list(self.critic.values()), cfg.lr)
+        self.actor_opt = Adam([*self.actor.values(), self.log_alpha], cfg.lr)
+        # the weights the forward passes use (bf16 copies of the hidden layers, or the same dicts),
+        # refreshed right after each weight update, where inductor fuses the cast into Adam's loop
+        self.actor_lp, self.critic_lp, self.target_lp = (
+            lowp(p, cfg) for p in (self.actor, self.critic, self.critic_target))
+        self._step = torch.compile(self._update, fullgraph=True, dynamic=False) if cfg.compile else self._update
+
+    # -- acting --------------------------------------------------------------------------------------
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """obs (obs_dim,) or (n, obs_dim) -> actions in [-1, 1] (float32), same leading shape."""
+        x = torch.as_tensor(np.asarray(obs, np.float32))
+        xb = x[None] if x.dim() == 1 else x
+        noise = None if deterministic else torch.randn(xb.shape[0], self.act_dim)
+        a = policy(self.actor, xb, self.cfg, noise)[0].numpy()   # fp32 weights: the exact network
+        return a[0] if x.dim() == 1 else a
+
+    # -- learning ------------------------------------------------------------------------------------
+    def update(self, obs, act, rew, next_obs, done) -> dict:
+        """One gradient step on a batch: (B, obs_dim), (B, act_dim), (B,), (B, obs_dim), (B,) tensors.
+
+        `done` is 1 only where the episode *terminated*; time-limit truncations bootstrap.
+        Returns the losses as 0-dim tensors (no synchronisation: call .item() only when logging).
+        """
+        # SB3 samples the policy on obs, then on next_obs: both noises are drawn here, in that order
+        # (outside the compiled function: inductor's own randn is slow and a different stream)
+        noise = torch.randn(2, obs.shape[0], self.act_dim)
+        return self._step(obs, act, rew, next_obs, done, noise)
+
+    def _update(self, obs, act, rew, next_obs, done, noise):
+        cfg = self.cfg
+        alpha = self.log_alpha.exp()                    # the coefficient *before* this step's update
+        noise_pi, noise_next = noise.unbind(0)   # the action on obs is only needed after the critic step
+
+        # 1. critics: regress both Q-networks on the soft TD target of the target critics
+        a_next, logp_next = policy(self.actor_lp, next_obs, cfg, noise_next)
+        q_next = twin_q(self.target_lp, next_obs, a_next, cfg).min(0).values
+        target = rew + cfg.gamma * (1.0 - done) * (q_next - alpha * logp_next)
+
+        def critic_loss_fn(w):
+            q = twin_q(w, obs, act, cfg)
+            loss = 0.5 * (q - target).pow(2).mean(-1).sum()        # SB3: 0.5 * sum of both MSEs
+            return loss, (loss, q)
+
+        grads, (critic_loss, q) = torch.func.grad(critic_loss_fn, has_aux=True)(self.critic_lp)
+        self.critic_opt.step(list(grads.values()))
+        _refresh(self.critic_lp, self.critic)
+
+        # 2. actor and entropy coefficient, through the *updated* critics (as SB3); the critic
+        #    weights are not differentiated (argnums), so no weight gradients are wasted on them
+        def actor_loss_fn(w, log_alpha):
+            a, logp = policy(w, obs, cfg, noise_pi)
+            q_pi = twin_q(self.critic_lp, obs, a, cfg).min(0).values
+            actor_loss = (alpha * logp - q_pi).mean()
+            alpha_loss = -(log_alpha * (logp.detach() + self.target_entropy)).mean()
+            return actor_loss + alpha_loss, (actor_loss, alpha_loss, logp)   # disjoint gradients
+
+        (g_actor, g_alpha), (actor_loss, alpha_loss, logp) = torch.func.grad(
+            actor_loss_fn, argnums=(0, 1), has_aux=True)(self.actor_lp, self.log_alpha)
+        self.actor_opt.step([*g_actor.values(), g_alpha])
+        _refresh(self.actor_lp, self.actor)
+
+        # 3. Polyak-average the target critics: t += tau * (online - t)
+        torch._foreach_lerp_(list(self.critic_target.values()), list(self.critic.values()), cfg.tau)
+        _refresh(self.target_lp, self.critic_target)
+        return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha_loss": alpha_loss,
+                "alpha": alpha, "q": q.mean(), "entropy": -logp.mean()}
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs (copies): weights, Adam moments, log_alpha, the torch RNG."""
+        return _clone({"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target,
+                       "log_alpha": self.log_alpha, "actor_opt": self.actor_opt.state_dict(),
+                       "critic_opt": self.critic_opt.state_dict(), "torch_rng": torch.get_rng_state(),
+                       "config": asdict(self.cfg)})
+
+    def load_state_dict(self, state: dict) -> None:
+        # copy in place: the compiled update keeps pointing at the same tensors
+        for name in ("actor", "critic", "critic_target"):
+            for k, v in getattr(self, name).items():
+                v.copy_(state[name][k])
+        self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        torch.set_rng_state(state["torch_rng"])
+        for lp, p in ((self.actor_lp, self.actor), (self.critic_lp, self.critic),
+                      (self.target_lp, self.critic_target)):
+            _refresh(lp, p)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Data collection: SAC online in one environment; the whole replay buffer is the dataset
+
+class ReplayBuffer:
+    """Every transition of the run, in order (nothing is ever overwritten: it becomes the dataset)."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.obs = torch.zeros(capacity, obs_dim)
+        self.act = torch.zeros(capacity, act_dim)
+        self.rew = torch.zeros(capacity)
+        self.next_obs = torch.zeros(capacity, obs_dim)
+        self.done = torch.zeros(capacity)        # 1.0 where the episode *terminated* (not truncated)
+        self.n = 0
+
+    def add(self, obs, act, rew, next_obs, terminated) -> None:
+        i = self.n
+        self.obs[i] = torch.from_numpy(obs)
+        self.act[i] = torch.from_numpy(act)
+        self.rew[i] = rew
+        self.next_obs[i] = torch.from_numpy(next_obs)
+        self.done[i] = float(terminated)
+        self.n += 1
+
+    def sample(self, batch_size: int):
+        idx = torch.randint(0, self.n, (batch_size,))   # uniform with replacement, as SB3
+        return tuple(x.index_select(0, idx) for x in (self.obs, self.act, self.rew, self.next_obs, self.done))
+
+    def arrays(self) -> dict:
+        """The first n transitions as numpy views (no copy)."""
+        n = self.n
+        return {"obs": self.obs[:n].numpy(), "act": self.act[:n].numpy(), "rew": self.rew[:n].numpy(),
+                "next_obs": self.next_obs[:n].numpy(), "done": self.done[:n].numpy()}
+
+    def load(self, arrays: dict) -> None:
+        n = len(arrays["rew"])
+        for name in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, name)[:n] = torch.as_tensor(arrays[name])
+        self.n = n
+
+
+def sac_evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
+    """Mean return and success rate of the deterministic policy (success: any step with info['success'])."""
+    returns, successes = [], []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        ret, success, done = 0.0, False, False
+        while not done:
+            obs, r, terminated, truncated, info = env.step(agent.act(obs, deterministic=True))
+            ret += r
+            success |= bool(info.get("success", False))
+            done = terminated or truncated
+        returns.append(ret)
+        successes.append(success)
+    return float(np.mean(returns)), float(np.mean(successes))
+
+
+def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None, eval_env=None,
+                eval_every: int = 10_000, eval_episodes: int = 10, state: dict | None = None,
+                checkpoint_every: int = 0, on_checkpoint=None, act_dim: int = None) -> dict:
+    """Train SAC for `steps` environment steps in total and return its whole replay buffer.
+
+    env: gym-style, reset() -> (obs, info), step(a) -> (obs, reward, terminated, truncated, info),
+         float32 observations of the task's raw size, actions in [-1, 1]^act_dim.
+    progress: optional callable(step, stats: dict), called about every 1000 steps.
+    eval_env: a second environment for the deterministic evaluations every `eval_every` steps.
+    state / checkpoint_every / on_checkpoint: resuming. Every `checkpoint_every` steps, at the next
+         episode boundary, `on_checkpoint(state)` receives the run's state (it holds numpy *views* of
+         the buffer: serialise it before returning). Passing that state back continues the run from
+         that boundary: an episode that was in progress when the process died is simply collected
+         anew. `steps` may grow between calls. The environment continues from its own state: if it
+         has get_rng_state()/set_rng_state(), that is saved and restored too, otherwise the resumed
+         run sees a different (equally distributed) stream of episodes.
+    Returns {observations (N, obs_dim) f32, actions (N, act_dim) f32, rewards (N,) f32,
+             terminals (N,) bool, episode_ends (E,) int64 (exclusive ends, last == N),
+             episode_returns (E,), episode_successes (E,) bool, curve [{step, return, success}],
+             state (as for on_checkpoint), agent (the SAC)}.
+    """
+    if state is None:
+        obs = np.asarray(env.reset()[0], np.float32)
+        obs_dim = obs.shape[0]
+    else:
+        obs, obs_dim = None, state["buffer"]["obs"].shape[1]   # resume at an episode boundary
+    agent = SAC(obs_dim, act_dim, cfg, seed)
+    buf = ReplayBuffer(steps, obs_dim, act_dim)
+    rng = np.random.default_rng(seed)                  # the uniformly random warm-up actions
+    run = {"step": 0, "episode_ends": [], "episode_returns": [], "episode_successes": [], "curve": []}
+    if state is not None:
+        agent.load_state_dict(state["agent"])
+        buf.load(state["buffer"])
+        rng.bit_generator.state = state["np_rng"]
+        run = {k: (list(state[k]) if isinstance(state[k], list) else state[k]) for k in run}
+        for e, key in ((env, "env_rng"), (eval_env, "eval_env_rng")):
+            if e is not None and state.get(key) is not None and hasattr(e, "set_rng_state"):
+                e.set_rng_state(state[key])
+
+    def snapshot() -> dict:
+        return {**{k: (list(v) if isinstance(v, list) else v) for k, v in run.items()},
+                "agent": agent.state_dict(), "buffer": buf.arrays(), "np_rng": rng.bit_generator.state,
+                "env_rng": env.get_rng_state() if hasattr(env, "get_rng_state") else None,
+                "eval_env_rng": eval_env.get_rng_state() if hasattr(eval_env, "get_rng_state") else None}
+
+    t, last_ckpt = run["step"], run["step"]
+    ep_ret, ep_success, losses = 0.0, False, None
+    while t < steps:
+        if obs is None:                                 # a new episode
+            obs = np.asarray(env.reset()[0], np.float32)
+        if t < cfg.learning_starts:
+            act = rng.uniform(-1, 1, act_dim).astype(np.float32)
+        else:
+            act = agent.act(obs)
+        next_obs, rew, terminated, truncated, info = env.step(act)
+        next_obs = np.asarray(next_obs, np.float32)
+        buf.add(obs, act, rew, next_obs, terminated)
+        t += 1
+        ep_ret += rew
+        ep_success |= bool(info.get("success", False))
+        obs = next_obs
+        if terminated or truncated or t == steps:      # (a run's last episode may be cut at `steps`)
+            run["episode_ends"].append(t)
+            run["episode_returns"].append(ep_ret)
+            run["episode_successes"].append(ep_success)
+            ep_ret, ep_success, obs = 0.0, False, None
+        # SB3's schedule: after every `update_every` steps, once past learning_starts
+        if t > cfg.learning_starts and t % cfg.update_every == 0:
+            for _ in range(cfg.gradient_steps):
+                losses = agent.update(*buf.sample(cfg.batch_size))
+        if eval_env is not None and t % eval_every == 0:
+            ret, success = sac_evaluate(agent, eval_env, eval_episodes)
+            run["curve"].append({"step": t, "return": ret, "success": success})
+        if progress is not None and (t % 1000 == 0 or t == steps):
+            stats = {"episodes": len(run["episode_returns"]),
+                     "return": run["episode_returns"][-1] if run["episode_returns"] else float("nan")}
+            if losses is not None:
+                stats.update({k: v.item() for k, v in losses.items()})   # the only sync, every 1000 steps
+            progress(t, stats)
+        if on_checkpoint is not None and checkpoint_every and t - last_ckpt >= checkpoint_every \
+                and len(run["episode_ends"]) and run["episode_ends"][-1] == t and t < steps:
+            run["step"] = last_ckpt = t                   # a boundary, after this step's updates and evaluation
+            on_checkpoint(snapshot())
+    run["step"] = t
+    data = buf.arrays()
+    return {"observations": data["obs"], "actions": data["act"], "rewards": data["rew"],
+            "terminals": data["done"].astype(bool),
+            "episode_ends": np.asarray(run["episode_ends"], np.int64),
+            "episode_returns": np.asarray(run["episode_returns"], np.float64),
+            "episode_successes": np.asarray(run["episode_successes"], bool),
+            "curve": run["curve"], "state": snapshot(), "agent": agent}
+
+
+
+# `--preset` of `--policy sac`: the paper's networks and budgets, and a budget for a 2-core CPU (the
+# 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide ~160/s).
+SAC_PRESETS = {
+    "paper": {"metaworld": dict(hidden=256, steps=2_000_000), "dmcontrol": dict(hidden=1024, steps=1_000_000)},
+    "small": {"metaworld": dict(hidden=256, steps=100_000), "dmcontrol": dict(hidden=256, steps=100_000)},
+}
+
+
+class RawObs:
+    """SAC learns from the task's own observation dims, not the zero-padded unified state."""
+
+    def __init__(self, env):
+        self.env, self.index = env, env.spec.index
+
+    def reset(self):
+        obs, info = self.env.reset()
+        return obs[self.index], info
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        return (obs[self.index], *rest)
+
+    def get_rng_state(self):
+        return self.env.get_rng_state()
+
+    def set_rng_state(self, state):
+        self.env.set_rng_state(state)
+
+
+def _tensors(x):
+    """numpy arrays -> tensors, recursively: a checkpoint torch.load(weights_only=True) can read."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(x.copy())
+    if isinstance(x, dict):
+        return {k: _tensors(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_tensors(v) for v in x]
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str = "", preset: str = "small",
+                eval_every: int = 10_000, eval_episodes: int = 10, ckpt_every: int = 10_000,
+                compile: bool = True) -> tuple[dict, dict]:
+    """Train a SAC expert on `task` and return its whole replay buffer. Every `ckpt_every` steps (at an
+    episode boundary) the run's state goes to OUT/<domain>/.<task>.partial/, so a killed run resumes there."""
+    spec = task_spec(task)
+    p = SAC_PRESETS[preset][spec.domain]
+    cfg = (SACConfig.metaworld if spec.domain == "metaworld" else SACConfig.dmcontrol)(hidden=p["hidden"],
+                                                                                      compile=compile)
+    steps = steps or p["steps"]
+    state_file = Path(out) / spec.domain / f".{spec.name}.partial" / "sac_state.pt"
+    state = None
+    if state_file.exists():
+        state = torch.load(state_file, weights_only=True)
+        print(f"{label}: resuming SAC at step {state['step']}", file=sys.stderr)
+
+    def on_checkpoint(s):
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(_tensors(s), state_file.with_suffix(".tmp"))
+        os.replace(state_file.with_suffix(".tmp"), state_file)
+
+    prog, t0 = Progress(steps, label), time.time()
+    start = state["step"] if state else 0
+    res = sac_collect(RawObs(make_env(task, seed)), steps, cfg, seed,
+                      progress=lambda t, s: prog.update(t, f"episode return {s['return']:.1f}"),
+                      eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
+                      eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
+                      on_checkpoint=on_checkpoint, act_dim=spec.act_dim)
+    wall = time.time() - t0
+    updates = max(steps - max(start, cfg.learning_starts), 0) // cfg.update_every * cfg.gradient_steps
+    data = {k: res[k] for k in ("observations", "actions", "rewards", "episode_ends")}
+    if spec.domain == "metaworld":
+        data["success_rate"] = float(res["episode_successes"].mean())
+    info = {"collector": "sac", "preset": preset, "steps": steps, "sac": asdict(cfg), "eval_curve": res["curve"],
+            "updates": updates, "updates_per_s_incl_env": round(updates / wall, 1)}
+    return data, info
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -654,7 +1180,14 @@ def main(argv=None):
     p.add_argument("--tasks", help="comma-separated task names, e.g. hammer-v3,cheetah-run")
     p.add_argument("--policy", choices=["sac", "scripted", "random"], default="scripted")
     p.add_argument("--episodes", type=int, default=100, help="episodes per task (scripted, random)")
-    p.add_argument("--steps", type=int, default=None, help="environment steps per task (sac)")
+    p.add_argument("--steps", type=int, default=None, help="environment steps per task (sac; default: --preset's)")
+    p.add_argument("--preset", choices=list(SAC_PRESETS), default="small",
+                   help="sac: 'paper' (256/1024-wide networks, 2M/1M steps) or 'small' (256 wide, 100K steps)")
+    p.add_argument("--eval-every", type=int, default=10_000, help="sac: evaluate the agent every N steps")
+    p.add_argument("--eval-episodes", type=int, default=10, help="sac: episodes per evaluation")
+    p.add_argument("--ckpt-every", type=int, default=10_000, help="sac: save the run's state every N steps")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                   help="sac: torch.compile the update (~1 min once; about 2x faster after)")
     p.add_argument("--noise-start", type=float, default=1.0, help="scripted: random-action rate, first episode")
     p.add_argument("--noise-end", type=float, default=0.0, help="scripted: random-action rate, last episode")
     p.add_argument("--out", default="data", help="dataset root: writes OUT/<domain>/<task>/")
@@ -689,7 +1222,8 @@ def main(argv=None):
         label = f"[{i + 1}/{len(tasks)}] {task}"
         t0 = time.time()
         if args.policy == "sac":
-            data, info = collect_sac(task, args.steps, args.seed, out, label)
+            data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset, args.eval_every,
+                                     args.eval_episodes, args.ckpt_every, args.compile)
         else:
             prog = Progress(args.episodes * spec.max_steps, label)
             if args.policy == "random":
@@ -701,6 +1235,7 @@ def main(argv=None):
         if "success_rate" in data:
             info["success_rate"] = data.pop("success_rate")
         write_dataset(out, task, data, info)
+        shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)  # SAC's resume state
     print(summary_table(out, tasks))
 
 

@@ -238,7 +238,7 @@ class MDDT(nn.Module):
         target = self.tokenizer.encode(actions).masked_fill(~mask, -100)  # -100: ignored by CE
         return F.cross_entropy(pred.flatten(0, 2), target.flatten(), ignore_index=-100)
 
-    def configure_optimizer(self, weight_decay=0.01, lr=1e-4, betas=(0.9, 0.95)):
+    def configure_optimizer(self, weight_decay=0.01, lr=1e-4, betas=(0.9, 0.999)):
         """AdamW (appendix 'Pre-training'); decay only matmul weights, not biases, LayerNorms or
         embedding tables. Only trainable parameters, so fine-tuning can freeze the rest first."""
         emb = {id(m.weight) for m in self.modules() if isinstance(m, nn.Embedding)}

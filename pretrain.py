@@ -1,0 +1,525 @@
+"""Stage 2 of the L2M pipeline: pre-train the Multi-Domain Decision Transformer, evaluate it online.
+
+The MDDT (paper section 2.3) learns from the offline datasets of many tasks at once, with the settings of
+appendix 'Pre-training'; evaluation rolls out every task in its real environment.
+
+    python pretrain.py --suite mt40+dmc10 --preset small --data data --out runs/pretrain/small
+    python pretrain.py --suite mt40 --out runs/pretrain/mt40             # cross-domain ablation's base model
+    python pretrain.py --suite mt40 --action-head mse --out runs/pretrain/mt40-mse   # single-domain DT
+    torchrun --standalone --nproc_per_node 4 pretrain.py --suite mt40+dmc10 --out runs/pretrain/paper
+
+Writes into --out: `metrics.jsonl` (one JSON object per logged step and per evaluation), `eval.json` (the
+latest evaluation: per task and aggregated), `config.json`, and `ckpt.pt` (model, optimizer, step, RNG
+states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues a killed run
+exactly; SIGTERM (what schedulers send before preempting) writes a checkpoint first.
+Later stages reuse `train`, `evaluate` and `load_pretrained`.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from datetime import timedelta
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+import collect
+import model as M
+
+
+def _f(default, help):  # a dataclass field whose help text is also the --flag's help
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class TrainConfig:
+    """Defaults are the paper's (appendix 'Pre-training'); PRESETS and flags override them."""
+    suite: str | None = _f("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
+    tasks: str | None = _f(None, "comma-separated task names instead of --suite")
+    data: str = _f("data", "dataset root written by collect.py (DATA/<domain>/<task>/)")
+    out: str = _f("runs/pretrain", "run folder: metrics.jsonl, eval.json, ckpt.pt")
+    model_size: str = _f("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M for everything after")
+    action_head: str = _f("ce", "'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)")
+    dropout: float = _f(0.2, "dropout in the trunk and on the embeddings")
+    context: int = _f(5, "timesteps per sequence (9 tokens each: 45 tokens)")
+    steps: int = _f(1_000_000, "optimizer updates")
+    batch_size: int = _f(1024, "sequences per update, over all processes and accumulation steps")
+    grad_accum: int = _f(1, "split each process's share of the batch into this many micro-batches")
+    lr: float = _f(1e-4, "peak learning rate (AdamW)")
+    min_lr: float = _f(1e-6, "the cosine decay ends here")
+    warmup_steps: int = _f(4000, "linear warm-up from 0 to --lr")
+    weight_decay: float = _f(0.01, "AdamW's decoupled weight decay (matmul weights only)")
+    # The paper keeps "default values for remaining parameters": PyTorch's AdamW betas.
+    beta1: float = _f(0.9, "AdamW beta1")
+    beta2: float = _f(0.999, "AdamW beta2")
+    grad_clip: float = _f(0.25, "clip the global gradient norm to this")
+    bf16: bool = _f(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with AMX/AVX512-BF16)")
+    eval_every: int = _f(50_000, "evaluate online every N updates (0: only at the end)")
+    eval_episodes: int = _f(10, "episodes per task and evaluation (0: no evaluation)")
+    log_every: int = _f(100, "write the mean loss to metrics.jsonl every N updates")
+    ckpt_every: int = _f(10_000, "write ckpt.pt every N updates (also at every evaluation and at the end)")
+    seed: int = _f(0, "seeds the model, the data sampling and the evaluation episodes")
+    threads: int = _f(0, "CPU threads per process (0: PyTorch's default); exact --resume needs the same")
+
+
+PRESETS = {
+    # seconds on a laptop CPU: for tests and CI; learns little
+    # (one thread: ops this small gain nothing from two, and on a busy machine OpenMP threads spin)
+    "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30, eval_every=0,
+                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1),
+    # under an hour for MT40+DMC10 on a shared 2-core CPU: one thread, bf16, ~1.3 updates/s (fp32: 0.7;
+    # two spinning threads on a busy machine: 0.25), plus two evaluations of ~2.5 min. A higher lr than
+    # the paper's: a 3.5M-parameter model and 0.35% of the paper's updates
+    "small": dict(model_size="small", steps=3500, batch_size=128, lr=3e-4, warmup_steps=350, eval_every=1750,
+                  eval_episodes=3, log_every=20, ckpt_every=500, threads=1),
+    # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
+    "paper": dict(model_size="40M", steps=1_000_000, batch_size=1024, lr=1e-4, warmup_steps=4000,
+                  eval_every=50_000, eval_episodes=10),
+}
+
+# Fields a resumed run may change without changing what it computes (everything else must match).
+OPERATIONAL = {"suite", "tasks", "data", "out", "eval_every", "eval_episodes", "log_every", "ckpt_every",
+               "grad_accum", "bf16", "threads"}
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from seeds the data collectors did not use
+
+
+class Stopped(collect.UserError):
+    """SIGTERM arrived; the checkpoint is written. Printed as one line like bad input."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# Data: even task sampling, one global batch per update
+
+def sample_batch(datasets: list, batch_size: int, context: int, rng: np.random.Generator) -> dict:
+    """A global batch of `batch_size` windows with the tasks sampled evenly (appendix 'Pre-training'):
+    every task gets batch_size // n windows and the remainder goes to randomly chosen tasks. Each task's
+    windows come from `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
+    n = len(datasets)
+    counts = np.full(n, batch_size // n)
+    counts[rng.choice(n, batch_size % n, replace=False)] += 1
+    parts = [d.sample(int(c), context, rng) for d, c in zip(datasets, counts) if c > 0]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def to_tensors(batch: dict, device) -> dict:
+    """numpy batch -> the keyword inputs of MDDT.forward (act_mask: True for the task's real action dims)."""
+    t = {k: torch.from_numpy(batch[k]).to(device)
+         for k in ("states", "actions", "rewards", "rtg", "timesteps")}
+    act_dim = torch.from_numpy(batch["act_dim"]).to(device)
+    t["act_mask"] = torch.arange(collect.MAX_ACT_DIM, device=device) < act_dim[:, None]
+    return t
+
+
+def load_datasets(tasks: list[str], data: str, suite: str | None = None) -> dict:
+    """Every task's dataset, or one UserError naming the missing tasks and the collect.py commands that
+    make them (collect.py skips complete tasks, so a suite's command is safe to rerun)."""
+    folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
+    missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
+    if missing:
+        policy = {"metaworld": "--policy scripted", "dmcontrol": "--policy sac --steps 100000"}
+        groups = {s: [t for t in collect.SUITES[s] if t in missing] for s in (suite or "").lower().split("+") if s}
+        groups = {f"--suite {s}": ts for s, ts in groups.items() if ts}
+        for domain in policy:  # anything not covered by a suite: --tasks lists
+            covered = {t for g in groups.values() for t in g}
+            rest = [t for t in missing if collect.domain_of(t) == domain and t not in covered]
+            if rest:
+                groups[f"--tasks {','.join(rest)}"] = rest
+        cmds = [f"`python collect.py {sel} {policy[collect.domain_of(ts[0])]} --out {data}`"
+                for sel, ts in groups.items()]
+        names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks ({names}); "
+                                f"make them with {' and '.join(cmds)}")
+    return {t: collect.load_dataset(folder(t)) for t in tasks}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Online evaluation: every task x episode as one batch of environments, KV-cached decoding
+
+@torch.no_grad()
+def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: int = 0, device="cpu",
+             bf16: bool = False, act_kwargs=None, label: str = "eval") -> dict:
+    """Roll out `episodes` episodes of every task, all environments stepped together (collect.VecEnv),
+    and return per-task scores and their aggregates.
+
+    targets: task -> its Dataset (conditions on `target_return`, the maximum return in the data;
+    appendix 'Pre-training') or a number (a constant target return). The RTG starts at target / reward
+    scale and falls by each scaled reward (section 2.3). The context is the last min(t + 1, context)
+    timesteps: all environments are in lockstep, so they share one length and need no padding. Only
+    environments still running are fed (Meta-World ends after 200 steps, DMControl after 1000).
+    act_kwargs: extra inputs of `model.act` (prompt/prefix/mod): a dict, or a function of the inputs dict
+    and each environment's task index into `tasks` (L2M-oracle routes by it).
+    """
+    was_training = model.training
+    model.eval()
+    device = torch.device(device)
+    names = [t for t in tasks for _ in range(episodes)]
+    task_index = torch.arange(len(tasks), device=device).repeat_interleave(episodes)
+    vec = collect.VecEnv(names, seed)
+    n, K, A = len(names), model.cfg.context, collect.MAX_ACT_DIM
+    scale = np.array([s.reward_scale for s in vec.specs], np.float32)
+    target = lambda t: targets[t].target_return if isinstance(targets[t], collect.Dataset) else float(targets[t])
+    rtg_now = np.array([target(t) for t in names], np.float32) / scale
+    act_mask = torch.arange(A, device=device) < torch.as_tensor(vec.act_dims, device=device)[:, None]
+    # the last K timesteps of every environment; slot -1 is the current one
+    hist = {"states": np.zeros((n, K, collect.STATE_DIM), np.float32), "actions": np.zeros((n, K, A), np.float32),
+            "rewards": np.zeros((n, K), np.float32), "rtg": np.zeros((n, K), np.float32),
+            "timesteps": np.zeros((n, K), np.int64)}
+    obs, t = vec.reset(), 0
+    progress = collect.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
+    while not vec.done.all():
+        for h in hist.values():
+            h[:, :-1] = h[:, 1:]  # slide the window one step (numpy copies overlapping slices safely)
+        hist["states"][:, -1], hist["rtg"][:, -1], hist["timesteps"][:, -1] = obs, rtg_now, t
+        hist["actions"][:, -1], hist["rewards"][:, -1] = 0.0, 0.0  # not known yet; `act` ignores them
+        live, T = np.flatnonzero(~vec.done), min(t + 1, K)
+        inputs = {k: torch.from_numpy(h[live, -T:]).to(device) for k, h in hist.items()}
+        inputs["act_mask"] = act_mask[live]
+        kw = act_kwargs(inputs, task_index[torch.from_numpy(live)]) if callable(act_kwargs) else (act_kwargs or {})
+        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            a = model.act(**inputs, **kw)
+        actions = np.zeros((n, A), np.float32)
+        actions[live] = a.float().cpu().numpy()
+        obs, reward, _ = vec.step(actions)
+        hist["actions"][:, -1], hist["rewards"][:, -1] = actions, reward / scale
+        rtg_now -= reward / scale
+        t += 1
+        progress.update(t)
+    model.train(was_training)
+
+    per_task = {}
+    returns, success = vec.returns.reshape(len(tasks), episodes), vec.success.reshape(len(tasks), episodes)
+    for i, task in enumerate(tasks):
+        r = {"return": float(returns[i].mean()), "return_std": float(returns[i].std()), "episodes": episodes,
+             "target_return": target(task)}
+        if collect.domain_of(task) == "metaworld":
+            r["success_rate"] = float(success[i].mean())
+        else:  # data-normalized (appendix 'Environments'): the dataset's own mean where we collected it
+            meta = targets[task].meta if isinstance(targets[task], collect.Dataset) else None
+            with np.errstate(divide="ignore", invalid="ignore"):
+                score = float(collect.normalized_score(task, r["return"], meta))
+            r["normalized_score"] = score if math.isfinite(score) else None  # undefined: data mean = random's
+        per_task[task] = r
+    mw = [r["success_rate"] for r in per_task.values() if "success_rate" in r]
+    dmc = [r["normalized_score"] for r in per_task.values() if r.get("normalized_score") is not None]
+    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}  # the paper's 'Mean Reward'
+    if mw:
+        agg["metaworld_success_rate"] = float(np.mean(mw))
+    if dmc:
+        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
+    return {"aggregate": agg, "tasks": per_task}
+
+
+def summary(ev: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in ev["aggregate"].items())
+
+
+# ----------------------------------------------------------------------------------------------------
+# Training loop
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to cfg.lr, then cosine decay to cfg.min_lr at cfg.steps (appendix 'Pre-training').
+    A pure function of the step: the step is all the scheduler state a checkpoint needs."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def bf16_available(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    # without AMX or AVX512-BF16 a CPU emulates bf16 and is slower than fp32
+    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
+                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+def distributed() -> tuple[int, int, torch.device]:
+    """(rank, world size, device). Initialises torch.distributed only under torchrun with WORLD_SIZE > 1:
+    nccl on GPUs (one per process, LOCAL_RANK), gloo on CPUs."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        # rank 0 evaluates alone while the others wait in their next collective: allow long evaluations
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=timedelta(hours=3))
+    return (dist.get_rank() if world > 1 else 0), world, device
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _rng_state(device) -> tuple:
+    return (torch.get_rng_state(), torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
+
+
+def save_checkpoint(path: Path, model, optimizer, step, data_rng, cfg, tasks, rank, world, device) -> None:
+    """All ranks call this (it gathers every rank's torch RNG, for dropout); rank 0 writes, atomically:
+    a temporary file renamed over the old one, so a kill mid-write leaves the previous checkpoint."""
+    torch_rng = [None] * world
+    if world > 1:
+        dist.all_gather_object(torch_rng, _rng_state(device))
+    else:
+        torch_rng = [_rng_state(device)]
+    if rank != 0:
+        return
+    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
+            "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng, "python": random.getstate()},
+            "config": {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(model.cfg), "tasks": tasks}}
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(ckpt, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path, device="cpu") -> dict:
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
+        raise collect.UserError(f"{path}: unreadable checkpoint ({type(e).__name__}); delete it to start over")
+
+
+def check_compatible(ckpt: dict, cfg: TrainConfig, model, tasks: list[str], path) -> None:
+    """A checkpoint continues only the run that wrote it: same model, tasks and training settings."""
+    saved = ckpt["config"]
+    diffs = [f"model {k}: {v} in the checkpoint, {getattr(model.cfg, k, None)} now"
+             for k, v in saved["model"].items() if getattr(model.cfg, k, None) != v]
+    diffs += [f"{k}: {v} in the checkpoint, {getattr(cfg, k, None)} now" for k, v in saved["train"].items()
+              if k not in OPERATIONAL and getattr(cfg, k, None) != v]
+    if saved["tasks"] != tasks:
+        diffs.append(f"tasks: {len(saved['tasks'])} in the checkpoint ({','.join(saved['tasks'][:3])},...), "
+                     f"{len(tasks)} now")
+    if diffs:
+        raise collect.UserError(f"{path} is from another config ({'; '.join(diffs)}); pass the same flags "
+                                "to continue it, or a new --out")
+
+
+def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kwargs=None, extra_loss=None,
+          eval_tasks=None, eval_targets=None, act_kwargs=None, resume: bool = False):
+    """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write metrics.jsonl,
+    ckpt.pt and eval.json into cfg.out (rank 0). Returns the final evaluation (None without one).
+
+    Reused by the fine-tuning stages:
+      * freeze parameters (requires_grad=False) before calling: only trainable ones get an optimizer
+        (`optimizer` defaults to model.configure_optimizer over exactly those) and gradients;
+      * forward_kwargs: extra inputs of model.forward (prompt, prefix, mod): a dict, or a function of
+        the micro-batch's input dict (e.g. the L2M pool selects its modulators from the states);
+      * extra_loss(model, batch, pred) -> a scalar added to the action loss (e.g. L2M's key term);
+      * eval_tasks / eval_targets / act_kwargs: what `evaluate` runs (default: the training tasks).
+    Under torchrun `model` is wrapped in DistributedDataParallel here.
+
+    Every process draws the same global batch from the same data RNG and takes its slice, and every
+    micro-batch's loss is weighted by its share of the batch's valid action tokens, so 1 process, N
+    processes and any --grad-accum compute the same update (up to float rounding; dropout masks differ).
+    """
+    rank, world, device = distributed()
+    out = Path(cfg.out)
+    ckpt_path, metrics_path = out / "ckpt.pt", out / "metrics.jsonl"
+    tasks = list(datasets)
+    per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
+    if rem or per_rank == 0:
+        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of processes x "
+                                f"--grad-accum = {world} x {cfg.grad_accum}")
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    bf16 = cfg.bf16 and bf16_available(device)
+    model.to(device)
+    raw = model  # the MDDT itself, for loss/act/state_dict; `model` may become its DDP wrapper
+    optimizer = optimizer or raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
+    data_rng = np.random.default_rng(cfg.seed)  # the same stream on every rank: the same global batch
+    torch.manual_seed(cfg.seed + rank)          # dropout: each rank its own masks
+    step = 0
+    if ckpt_path.exists():
+        if not resume:
+            raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, or a new --out")
+        ckpt = read_checkpoint(ckpt_path, device)
+        check_compatible(ckpt, cfg, raw, tasks, ckpt_path)
+        raw.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        step = ckpt["step"]
+        data_rng.bit_generator.state = ckpt["rng"]["data"]
+        random.setstate(ckpt["rng"]["python"])
+        if len(ckpt["rng"]["torch"]) == world:  # a different process count gets fresh dropout streams
+            cpu_state, cuda_state = ckpt["rng"]["torch"][rank]
+            torch.set_rng_state(cpu_state.cpu())
+            if cuda_state is not None and device.type == "cuda":
+                torch.cuda.set_rng_state(cuda_state.cpu(), device)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        # keep only what the checkpoint has seen: a killed run may have logged steps past its checkpoint
+        old = metrics_path.read_text().splitlines() if metrics_path.exists() else []
+        metrics_path.write_text("".join(l + "\n" for l in old if l.strip() and json.loads(l)["step"] <= step))
+        _write_json(out / "config.json", {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
+                                          "tasks": tasks, "world_size": world, "bf16": bf16})
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(model, [device] if device.type == "cuda" else None)
+    eval_tasks = eval_tasks or tasks
+    eval_targets = eval_targets or datasets
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+
+    def log(record):
+        if rank == 0:
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    def run_eval():
+        ev = None
+        if rank == 0 and cfg.eval_episodes > 0:
+            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET, device,
+                          bf16, act_kwargs, label=f"eval @ {step}")
+            ev["step"] = step
+            log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
+            _write_json(out / "eval.json", ev)
+            print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
+        return ev
+
+    def checkpoint():
+        save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, cfg, tasks, rank, world, device)
+
+    stop = {"signal": False}  # SIGTERM: finish the update, checkpoint, exit
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(signal=True))
+    progress = collect.Progress(cfg.steps, "train") if rank == 0 else None
+    tokens_per_step = cfg.batch_size * cfg.context * M.TOKENS_PER_STEP
+    window_loss, window_steps, t_log = 0.0, 0, time.time()
+    model.train()
+    try:
+        while step < cfg.steps:
+            lr = lr_at(step, cfg)
+            for g in optimizer.param_groups:
+                g["lr"] = lr
+            batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, cfg.context, data_rng)
+            n_valid = float((batch["act_dim"] * cfg.context).sum())  # action tokens with a loss, whole batch
+            stats = torch.zeros(2, device=device)                    # action loss, extra loss
+            for a in range(cfg.grad_accum):
+                i = rank * cfg.grad_accum + a
+                part = {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
+                mb = to_tensors(part, device)
+                kw = forward_kwargs(mb) if callable(forward_kwargs) else (forward_kwargs or {})
+                sync = a == cfg.grad_accum - 1 or world == 1
+                with (nullcontext() if sync else model.no_sync()):
+                    with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+                        pred = model(**mb, **kw)
+                    loss = raw.loss(pred.float(), mb["actions"], mb["act_mask"])
+                    # this micro-batch's share of the global mean; DDP averages over ranks, hence * world
+                    w = float(part["act_dim"].sum()) * cfg.context / n_valid
+                    total = loss * w * world
+                    stats[0] += loss.detach() * w
+                    if extra_loss is not None:
+                        extra = extra_loss(raw, mb, pred)
+                        total = total + extra / cfg.grad_accum
+                        stats[1] += extra.detach() / (cfg.grad_accum * world)
+                    total.backward()
+            if world > 1:
+                dist.all_reduce(stats)
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            loss_value, grad_value = float(stats.sum()), float(grad_norm)
+            if not (math.isfinite(loss_value) and math.isfinite(grad_value)):  # before the update touches weights
+                bad = loss_value if not math.isfinite(loss_value) else grad_value
+                what = "loss" if not math.isfinite(loss_value) else "gradient norm"
+                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} at step {step + 1}; "
+                                        "lower --lr or check the data (the last checkpoint is untouched)")
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            step += 1
+            window_loss, window_steps = window_loss + loss_value, window_steps + 1
+
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                dt = time.time() - t_log
+                record = {"step": step, "loss": window_loss / window_steps, "lr": lr, "grad_norm": grad_value,
+                          "tokens_per_s": round(tokens_per_step * window_steps / dt),
+                          "steps_per_s": round(window_steps / dt, 3)}
+                if extra_loss is not None:
+                    record["extra_loss"] = float(stats[1])
+                log(record)
+                window_loss, window_steps, t_log = 0.0, 0, time.time()
+            if progress:
+                progress.update(step, f"loss {loss_value:.4f} lr {lr:.2e}")
+            # evaluate before checkpointing: a checkpoint at step k means evaluation k is done
+            evaluate_now = cfg.eval_every > 0 and step % cfg.eval_every == 0 and step < cfg.steps
+            if evaluate_now:
+                run_eval()
+                t_log = time.time()
+            if world > 1:  # every rank must stop at the same update, as they all write the checkpoint
+                flag = torch.tensor([float(stop["signal"])], device=device)
+                dist.all_reduce(flag)
+                stop["signal"] = bool(flag.item())
+            if step % cfg.ckpt_every == 0 or evaluate_now or stop["signal"] or step == cfg.steps:
+                checkpoint()
+            if stop["signal"]:
+                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, continue with --resume")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    # the end (also of a resumed, finished run): evaluate unless the last evaluation is of this step
+    done = out / "eval.json"
+    if rank == 0 and done.exists() and json.loads(done.read_text()).get("step") == step:
+        return json.loads(done.read_text())
+    return run_eval()
+
+
+def load_pretrained(path, device="cpu") -> M.MDDT:
+    """The model of a pre-training checkpoint, rebuilt from the config stored in it (for later stages)."""
+    ckpt = read_checkpoint(path, device)
+    model = M.MDDT(M.Config(**ckpt["config"]["model"]))
+    model.load_state_dict(ckpt["model"])
+    return model.to(device)
+
+
+# ----------------------------------------------------------------------------------------------------
+
+def parse_config(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
+    """dataclass defaults < --preset < flags. Every TrainConfig field is a --flag (bools: --x / --no-x)."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", choices=list(PRESETS), help="tiny: seconds, for tests; small: ~1 h on a "
+                   "2-core CPU; paper: the paper's settings (the defaults)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
+    for f in dataclasses.fields(TrainConfig):
+        flag, kind = "--" + f.name.replace("_", "-"), type(f.default) if f.default is not None else str
+        if kind is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f.metadata["help"])
+        else:
+            choices = {"model_size": list(M.SIZES), "action_head": ["ce", "mse"]}.get(f.name)
+            p.add_argument(flag, type=kind, default=None, choices=choices, help=f.metadata["help"])
+    args = p.parse_args(argv)
+    flags = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
+    values = {**PRESETS.get(args.preset, {}), **{k: v for k, v in flags.items() if v is not None}}
+    if args.tasks and args.suite is None:  # --tasks replaces the default suite
+        values["suite"] = None
+    return TrainConfig(**values), args
+
+
+def main(argv=None):
+    cfg, args = parse_config(argv)
+    tasks = collect.resolve_tasks(cfg.suite, cfg.tasks)
+    datasets = load_datasets(tasks, cfg.data, cfg.suite)
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
+    net = M.MDDT(M.config_for(cfg.model_size, dropout=cfg.dropout, context=cfg.context,
+                              action_head=cfg.action_head))
+    rank = int(os.environ.get("RANK", 0))
+    if rank == 0:
+        print(f"pretrain: {M.n_params(net) / 1e6:.2f}M parameters, {len(tasks)} tasks, "
+              f"{sum(len(d) for d in datasets.values()):,} transitions -> {cfg.out}", file=sys.stderr)
+    ev = train(net, datasets, cfg, resume=args.resume)
+    if ev is not None and rank == 0:
+        print(f"final: {summary(ev)} -> {Path(cfg.out) / 'eval.json'}")
+    if dist.is_initialized():
+        dist.barrier()  # the other ranks wait for rank 0's final evaluation
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    collect.run_main(main)

@@ -1,0 +1,119 @@
+"""finetune.py: what each method freezes and trains, its checkpoint, and its bad-input messages.
+Real (tiny) datasets from collect.py and a real (tiny) pre-training run; no mocks."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import collect
+import finetune
+import model as M
+import pretrain
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli(script, *args, timeout=300):
+    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="session")
+def base(tmp_path_factory):
+    """A tiny dataset and a tiny pre-trained checkpoint."""
+    root = tmp_path_factory.mktemp("ft")
+    data = root / "data"
+    for task, eps in (("reach-v3", 2), ("hammer-v3", 2), ("pendulum-swingup", 1)):
+        d, info = (collect.collect_scripted(task, eps, 0, 0.5, 0.0) if task.endswith("-v3")
+                   else collect.collect_random(task, eps, 0))
+        d.pop("success_rate", None)
+        collect.write_dataset(data, task, d, info)
+    r = cli("pretrain.py", "--preset", "tiny", "--tasks", "reach,pendulum-swingup", "--steps", "10",
+            "--eval-episodes", "0", "--data", str(data), "--out", str(root / "pt"))
+    assert r.returncode == 0, r.stderr
+    return data, root / "pt" / "ckpt.pt"
+
+
+def tensors(net):
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+@pytest.mark.parametrize("method", finetune.SINGLE)
+def test_frozen_stay_bitwise_trainable_change(base, tmp_path, method):
+    data, ckpt = base
+    before = tensors(pretrain.load_pretrained(ckpt))
+    cfg = finetune.FinetuneConfig(steps=3, batch_size=8, eval_every=0, eval_episodes=0, bf16=False, lr=1e-2)
+    out = tmp_path / method
+    ev = finetune.run(method, ["hammer-v3"], cfg, str(ckpt), str(data), out)
+    net = finetune.load_finetuned(out / "finetuned.pt")
+    after = tensors(net)
+    trained = set(torch.load(out / "finetuned.pt", weights_only=True)["trainable"])
+    for k, v in before.items():  # the pre-trained model's own tensors
+        if k in trained:
+            assert not torch.equal(v, after[k]), f"{method}: trainable {k} did not change"
+        else:
+            assert torch.equal(v, after[k]), f"{method}: frozen {k} changed"
+    new = [k for k in after if k not in before]  # the method's own parameters
+    assert all(k.startswith("peft.") for k in new)
+    if method in ("ft", "ft-head", "ft-last+head"):
+        assert not new
+    else:
+        assert new and trained == {k for k in new if k in trained} and trained
+        assert any(not torch.equal(after[k], torch.zeros_like(after[k])) for k in trained)
+    expected = {"ft": lambda k: True, "ft-head": lambda k: k.startswith("head."),
+                "ft-last+head": lambda k: k.startswith(("head.", "ln_f.", f"blocks.{net.cfg.n_layer - 1}."))}
+    if method in expected:
+        assert trained == {k for k in before if expected[method](k)}
+    t, total = ev["trainable_params"], sum(v.numel() for v in after.values())
+    assert t == sum(after[k].numel() for k in trained) and ev["trainable_fraction"] == pytest.approx(t / total)
+
+
+def test_count_params_and_paper_fractions():
+    cfg = finetune.FinetuneConfig()
+    lora = finetune.count_params("lora", cfg, "40M")
+    d, L, r = 768, 6, 8
+    assert lora["trainable_params"] == L * r * ((d + d) * 2 + (d + 4 * d))  # q, v and fc
+    ft = finetune.count_params("ft", cfg, "40M")
+    assert ft["trainable_fraction"] == 1.0
+    r = cli("finetune.py", "--method", "prompt-tuning", "--count-params", "--preset", "paper")
+    row = json.loads(r.stdout)
+    assert row["trainable_params"] == 25 * 768 and r.returncode == 0
+
+
+def test_bad_input_one_line(base, tmp_path):
+    data, ckpt = base
+    cases = [
+        (["--method", "loraa", "--task", "hammer", "--pretrained", str(ckpt)], "valid methods: ft, ft-head"),
+        (["--method", "lora", "--task", "hammer", "--pretrained", str(tmp_path / "nope.pt")],
+         "no pre-trained checkpoint"),
+        (["--method", "lora", "--task", "cheetah-run", "--pretrained", str(ckpt), "--data", str(data)],
+         "no dataset for 1 of 1 tasks"),
+    ]
+    # a checkpoint whose action space has 4 dims cannot take a 6-dim task
+    small = M.MDDT(M.config_for("tiny", act_dim=4))
+    ck = torch.load(ckpt, weights_only=True)
+    ck["model"], ck["config"]["model"] = small.state_dict(), {**ck["config"]["model"], "act_dim": 4}
+    torch.save(ck, tmp_path / "mw_only.pt")
+    collect.write_dataset(data, "walker-walk", *collect.collect_random("walker-walk", 1, 0))
+    cases.append((["--method", "lora", "--task", "walker-walk", "--pretrained", str(tmp_path / "mw_only.pt"),
+                   "--data", str(data)], "walker-walk lies outside the pre-trained model's spaces"))
+    for args, msg in cases:
+        r = cli("finetune.py", *args, "--preset", "tiny", "--out", str(tmp_path / "runs"))
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
+    data, ckpt = base
+    cfg = finetune.FinetuneConfig(steps=2, batch_size=8, eval_every=0, eval_episodes=0, bf16=False)
+    finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), tmp_path / "lora")
+    other = tmp_path / "other.pt"
+    ck = torch.load(ckpt, weights_only=True)
+    ck["model"] = {k: v + 1 for k, v in ck["model"].items()}
+    torch.save(ck, other)
+    with pytest.raises(collect.UserError, match="fine-tuned from a checkpoint with sha256"):
+        finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt", pretrained=other)
+    finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt")  # its own base loads

@@ -1,0 +1,182 @@
+"""Pre-training: the command line end to end, exact resume after a kill, data parallel = one process,
+and bad input as one clear line. Real simulators and real (tiny) datasets made by collect.py."""
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import collect
+import pretrain
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = "reach-v3,button-press-v3,point_mass-easy"  # two Meta-World tasks (4 act dims), one DMControl (2)
+# a few fast updates: tiny model, small batch, every step logged, no evaluation unless a test asks
+FAST = ["--tasks", TASKS, "--preset", "tiny", "--batch-size", "24", "--log-every", "1", "--eval-episodes", "0"]
+
+
+@pytest.fixture(scope="session")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    for task in ("reach-v3", "button-press-v3"):
+        arrays, info = collect.collect_scripted(task, 4, seed=0)
+        info["success_rate"] = arrays.pop("success_rate")
+        collect.write_dataset(root, task, arrays, info)
+    arrays, info = collect.collect_random("point_mass-easy", 2, seed=0)
+    collect.write_dataset(root, "point_mass-easy", arrays, info)
+    return root
+
+
+# One thread per process: a tiny model gains nothing from two, a shared 2-core machine makes two threads
+# spin (10x slower), and the bitwise comparisons below should not depend on how a busy machine splits work.
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def cli(*args, timeout=120, launcher=()):
+    cmd = [sys.executable, *launcher, str(ROOT / "pretrain.py"), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=ENV)
+
+
+def losses(out) -> dict:
+    lines = (Path(out) / "metrics.jsonl").read_text().splitlines()
+    return {r["step"]: r["loss"] for r in map(json.loads, lines) if "loss" in r}
+
+
+def sha(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def assert_one_line_error(r, *fragments):
+    assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: "), r.stderr
+    for f in fragments:
+        assert f in last, last
+
+
+def test_config_layers_and_even_batches(data):
+    cfg, _ = pretrain.parse_config([])
+    paper = (cfg.model_size, cfg.batch_size, cfg.steps, cfg.lr, cfg.warmup_steps, cfg.grad_clip, cfg.dropout)
+    assert paper == ("40M", 1024, 1_000_000, 1e-4, 4000, 0.25, 0.2)
+    cfg, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16", "--tasks", "reach"])
+    assert (cfg.model_size, cfg.steps, cfg.batch_size, cfg.bf16, cfg.suite) == ("tiny", 7, 64, False, None)
+    # warm-up is linear from ~0, the cosine ends at min_lr
+    cfg = pretrain.TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-6)
+    assert pretrain.lr_at(0, cfg) == pytest.approx(1e-4) and pretrain.lr_at(9, cfg) == pytest.approx(1e-3)
+    assert pretrain.lr_at(100, cfg) == pytest.approx(1e-6) and pretrain.lr_at(55, cfg) == pytest.approx(5.005e-4)
+
+    ds = pretrain.load_datasets(TASKS.split(","), data)
+    b = pretrain.sample_batch(list(ds.values()), 64, 5, np.random.default_rng(0))
+    counts = np.unique(b["act_dim"], return_counts=True)[1]   # Meta-World 4 dims (2 tasks), point_mass 2
+    assert sorted(counts) in ([21, 43], [22, 42]), counts      # 64 = 21 + 21 + 22 in some order
+    t = pretrain.to_tensors(b, "cpu")
+    assert t["states"].shape == (64, 5, 204) and t["act_mask"].shape == (64, 6)
+    assert (t["act_mask"].sum(1) == torch.from_numpy(b["act_dim"])).all()
+
+
+def test_tiny_preset_end_to_end(data, tmp_path):
+    t0 = time.time()
+    r = cli("--tasks", TASKS, "--preset", "tiny", "--steps", "40", "--data", data, "--out", tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert time.time() - t0 < 120
+    records = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    train = [x for x in records if "loss" in x]
+    assert [x["step"] for x in train] == [10, 20, 30, 40]
+    assert all({"lr", "tokens_per_s", "grad_norm"} <= x.keys() for x in train)
+    assert train[-1]["loss"] < train[0]["loss"] < np.log(64) + 0.1   # starts near uniform over 64 bins, learns
+    ev = json.loads((tmp_path / "eval.json").read_text())
+    assert ev["step"] == 40 and set(ev["tasks"]) == set(TASKS.split(","))
+    assert "success_rate" in ev["tasks"]["reach-v3"] and "normalized_score" in ev["tasks"]["point_mass-easy"]
+    assert {"metaworld_success_rate", "dmcontrol_normalized_score", "mean_return"} <= ev["aggregate"].keys()
+    assert ev["tasks"]["point_mass-easy"]["target_return"] == pytest.approx(
+        json.loads((data / "dmcontrol/point_mass-easy/meta.json").read_text())["return_max"])
+    assert [x for x in records if "eval" in x][0]["step"] == 40
+    ckpt = torch.load(tmp_path / "ckpt.pt", weights_only=True)
+    assert ckpt["step"] == 40 and ckpt["config"]["train"]["model_size"] == "tiny"
+    assert {"data", "torch", "python"} <= ckpt["rng"].keys() and "optimizer" in ckpt
+    model = pretrain.load_pretrained(tmp_path / "ckpt.pt")  # what the fine-tuning stage starts from
+    assert model.cfg.n_embd == 64
+    assert "final: " in r.stdout
+
+
+def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
+    """SIGKILL after the first checkpoint, resume, SIGTERM (which checkpoints), resume to the end:
+    the same losses as one uninterrupted run, step for step (dropout on: the RNGs are restored)."""
+    args = [*FAST, "--steps", "60", "--ckpt-every", "10", "--data", data]
+    ref = cli(*args, "--out", tmp_path / "ref")
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "killed"
+
+    def ckpt_mtime():
+        return (out / "ckpt.pt").stat().st_mtime_ns if (out / "ckpt.pt").exists() else None
+
+    def start_and_signal(sig, extra=()):
+        """Start the run and send `sig` as soon as it has written a new checkpoint."""
+        old = ckpt_mtime()
+        cmd = [sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out", str(out), *extra]
+        p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 90
+        while time.time() < deadline and p.poll() is None and ckpt_mtime() == old:
+            time.sleep(0.01)
+        assert p.poll() is None, "the run finished before it could be interrupted"
+        p.send_signal(sig)
+        return p.communicate(timeout=60)[1], p.returncode
+
+    _, rc = start_and_signal(signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    killed_at = torch.load(out / "ckpt.pt", weights_only=True)["step"]
+    err, rc = start_and_signal(signal.SIGTERM, ["--resume"])
+    assert rc != 0 and "Traceback" not in err and "stopped by SIGTERM" in err.strip().splitlines()[-1], err
+    step = torch.load(out / "ckpt.pt", weights_only=True)["step"]
+    assert step > killed_at and max(losses(out)) == step  # SIGTERM checkpointed the step it stopped at
+    r = cli(*args, "--out", out, "--resume")
+    assert r.returncode == 0, r.stderr
+    a, b = losses(tmp_path / "ref"), losses(out)
+    assert list(a) == list(b) == list(range(1, 61))
+    np.testing.assert_allclose(list(b.values()), list(a.values()), rtol=0, atol=1e-6)
+
+
+def test_two_processes_match_one(data, tmp_path):
+    """torchrun with 2 gloo processes x 2 accumulation steps = 1 process, the same global batch."""
+    args = [*FAST, "--steps", "6", "--dropout", "0", "--no-bf16", "--data", data]
+    one = cli(*args, "--out", tmp_path / "one")
+    assert one.returncode == 0, one.stderr
+    two = cli(*args, "--out", tmp_path / "two", "--grad-accum", "2", "--eval-episodes", "1",
+              launcher=["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"])
+    assert two.returncode == 0, two.stderr
+    assert json.loads((tmp_path / "two/config.json").read_text())["world_size"] == 2
+    a, b = losses(tmp_path / "one"), losses(tmp_path / "two")
+    assert list(a) == list(b) == list(range(1, 7))
+    np.testing.assert_allclose(list(b.values()), list(a.values()), rtol=0, atol=1e-5)
+    assert json.loads((tmp_path / "two/eval.json").read_text())["step"] == 6  # rank 0 evaluated
+
+
+def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
+    out = tmp_path / "run"
+    assert cli(*FAST, "--steps", "3", "--data", data, "--out", out).returncode == 0
+    before = sha(out / "ckpt.pt")
+
+    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out, "--resume", "--model-size", "small")
+    assert_one_line_error(r, "from another config", "n_layer")
+    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out)   # no --resume: never overwrite a run
+    assert_one_line_error(r, "--resume")
+    assert sha(out / "ckpt.pt") == before
+
+    r = cli(*FAST, "--tasks", TASKS + ",cartpole-balance,hammer", "--data", data, "--out", tmp_path / "x")
+    assert_one_line_error(r, "cartpole-balance", "hammer-v3", "collect.py --tasks hammer-v3 --policy scripted",
+                          "collect.py --tasks cartpole-balance --policy sac")
+    assert not (tmp_path / "x").exists()
+
+    nan = tmp_path / "nan"
+    r = cli(*FAST, "--steps", "20", "--lr", "1e30", "--ckpt-every", "1", "--data", data, "--out", nan)
+    assert_one_line_error(r, "became", "lower --lr or check the data")
+    bad_step = int(r.stderr.split(" at step ")[1].split(";")[0])
+    ckpt = torch.load(nan / "ckpt.pt", weights_only=True)  # the last good checkpoint, readable
+    assert ckpt["step"] == bad_step - 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
