@@ -632,6 +632,31 @@ def report_tsne(args, out, written, notes):
 
 # ----------------------------------------------------------------------------------------------------
 
+def report_collection(data: Path, out: Path, written: list, notes: list) -> None:
+    """The SAC experts' learning curves (appendix 'Dataset'): the evaluations collect.py stores in meta.json."""
+    curves = {}
+    for meta in sorted(data.glob("*/*/meta.json")):
+        m = read_json(meta)
+        if m and m.get("eval_curve"):
+            curves[m["task"]] = m
+    if not curves:
+        notes.append(f"missing: SAC learning curves: no SAC datasets under {data}")
+        return
+    fig, axes = plt.subplots(1, len(curves), figsize=(4 * len(curves), 3), squeeze=False)
+    rows = []
+    for ax, (task, m) in zip(axes[0], curves.items()):
+        c = m["eval_curve"]
+        key = "success" if m["domain"] == "metaworld" else "return"
+        ax.plot([p["step"] for p in c], [p[key] for p in c], marker="o")
+        ax.set(title=task, xlabel="environment steps", ylabel="success rate" if key == "success" else "return")
+        rows.append([task, m["steps"], m["sac"]["hidden"], float(c[-1][key]), float(max(p[key] for p in c)),
+                     m["return_mean"], m.get("wall_s"), m.get("updates_per_s_incl_env")])
+    save(fig, out, "sac_learning_curves", written)
+    write_table(out, "sac_collection", ["task", "steps", "width", "final eval", "best eval", "dataset mean return",
+                                        "wall s", "updates/s (with env)"], rows,
+                "SAC data collection: deterministic evaluations during training (collect.py --policy sac).", written)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--runs", default="runs", help="folder holding the runs of pretrain.py, finetune.py, continual.py")
@@ -652,7 +677,9 @@ def main(argv=None):
         raise collect.UserError(f"{root}: no such folder; pass the --out folders of the stages as --runs")
     written, notes = [], []
     runs = find_runs(root, notes)
-    if not any(runs.values()) and not args.tsne_checkpoint:
+    if Path(args.data).is_dir():
+        report_collection(Path(args.data), out, written, notes)
+    if not any(runs.values()) and not args.tsne_checkpoint and not written:
         print(f"{root}: no runs found (no pretrain.py config.json, finetune.py eval.json or continual.py "
               "results.json): nothing to analyze")
         return

@@ -6,7 +6,9 @@
 
 Sections: `env` (our environment code and scripted collection vs raw simulator stepping), `data`
 (sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC updates/s at the
-paper's network widths).
+paper's network widths), `train` (MDDT training tokens/s and the fraction of this machine's matmul peak),
+`decode` (batched KV-cached acting vs one environment at a time without a cache), `eval` (end-to-end
+evaluation as a fraction of raw simulator speed).
 """
 import argparse
 import json
@@ -134,7 +136,92 @@ def bench_sac():
     return out
 
 
-SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac}
+# ---- the MDDT: training throughput, action decoding, evaluation (model.py, pretrain.py) ----------------
+
+def matmul_peak(dtype, n=4096):
+    """This machine's matmul FLOP/s in `dtype`: the ceiling the training figures are a fraction of."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return 2 * n ** 3 * timed(lambda: a @ b, min_time=2.0)
+
+
+def train_flops_per_token(cfg):
+    """6 N per token for the matmuls (forward + backward; N = trunk and head weights) plus attention's
+    QK^T and AV (12 L T d per token with T = 45 tokens), nanoGPT's estimate."""
+    import model as M
+    d, L, T = cfg.n_embd, cfg.n_layer, cfg.context * M.TOKENS_PER_STEP
+    n_matmul = L * 12 * d * d + d * cfg.state_dim + d * cfg.n_bins
+    return 6 * n_matmul + 12 * L * T * d
+
+
+def bench_train(sizes=("small", "40M"), batch=32, steps=4):
+    import model as M
+    import pretrain
+    out, peaks = [], {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    rng = np.random.default_rng(0)
+    for size in sizes:
+        cfg = M.config_for(size)
+        net = M.MDDT(cfg)
+        opt = net.configure_optimizer()
+        B, T = batch, cfg.context
+        mb = {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1, "rewards": torch.rand(B, T),
+              "rtg": torch.rand(B, T), "timesteps": torch.from_numpy(rng.integers(0, 200, (B, T))),
+              "act_mask": torch.ones(B, 6, dtype=torch.bool)}
+        for dtype in ("fp32", "bf16"):
+            def step():
+                with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
+                    pred = net(**mb)
+                net.loss(pred.float(), mb["actions"], mb["act_mask"]).backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+            tokens_per_s = timed(step, min_time=3.0) * B * T * M.TOKENS_PER_STEP
+            out.append({"size": size, "n_layer": cfg.n_layer, "n_head": cfg.n_head, "n_embd": cfg.n_embd, "batch": B,
+                        "dtype": dtype, "tokens_per_s": tokens_per_s,
+                        "peak_fraction": tokens_per_s * train_flops_per_token(cfg) / peaks[dtype]})
+    return {"train": out, "matmul_peak_flops": peaks}
+
+
+def bench_decode(size="small", n_envs=50):
+    """One environment step's actions for n_envs environments: batched KV-cached `act` against one
+    environment at a time recomputing the whole context for every action dim (how the authors' code acts)."""
+    import model as M
+    net = M.MDDT(M.config_for(size)).eval()
+    B, T = n_envs, 5
+    x = {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1, "rewards": torch.rand(B, T),
+         "rtg": torch.rand(B, T), "timesteps": torch.arange(T).repeat(B, 1),
+         "act_mask": torch.arange(6) < torch.tensor([4, 6, 1, 2, 6] * (B // 5))[:, None]}
+    one = [{k: v[i:i + 1] for k, v in x.items()} for i in range(B)]
+    assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))  # same actions
+    batched = timed(lambda: net.act(**x))
+    single = timed(lambda: [net.act_reference(**o) for o in one], min_time=3.0)
+    return {"size": size, "envs": B, "batched_cached_steps_per_s": batched, "one_at_a_time_steps_per_s": single,
+            "eval_speedup": batched / single}
+
+
+def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"),
+               episodes=4):
+    """End-to-end evaluation (pretrain.evaluate: environments + KV-cached decoding) in environment steps/s,
+    as a fraction of stepping the same environments with random actions (the simulator's limit)."""
+    import model as M
+    import pretrain
+    net = M.MDDT(M.config_for(size))
+    names = [t for t in tasks for _ in range(episodes)]
+    steps = len(names) * 200
+
+    def raw():
+        vec = collect.VecEnv(names, 0)
+        vec.reset()
+        while not vec.done.all():
+            vec.step(np.random.uniform(-1, 1, (len(names), collect.MAX_ACT_DIM)))
+    sim = steps * timed(raw, min_time=0.1)
+    t0 = time.perf_counter()
+    pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0, bf16=False, label="bench eval")
+    ours = steps / (time.perf_counter() - t0)
+    return {"size": size, "envs": len(names), "sim_steps_per_s": sim, "eval_steps_per_s": ours,
+            "eval_sim_fraction": ours / sim}
+
+
+SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "train": bench_train,
+            "decode": bench_decode, "eval": bench_eval}
 
 
 def main():
@@ -153,7 +240,7 @@ def main():
         result[name] = SECTIONS[name]()
         if not args.json:
             for k, v in result[name].items():
-                print(f"{name:>5} {k:<45} {v:>14,.3f}" if isinstance(v, float) else f"{name:>5} {k:<45} {v:>14}")
+                print(f"{name:>6} {k:<45} {v:>14,.3f}" if isinstance(v, float) else f"{name:>6} {k:<45} {v}")
     if args.json:
         print(json.dumps(result, indent=1))
 

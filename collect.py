@@ -350,7 +350,7 @@ ARRAYS = {  # file -> dtype
 }
 
 
-def _sha256(path: Path) -> str:
+def sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 24), b""):
@@ -380,7 +380,7 @@ def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
                 return_mean=float(returns.mean()), return_max=float(returns.max()),
                 return_min=float(returns.min()), return_std=float(returns.std()))
     meta.update(info)
-    meta["sha256"] = {f"{n}.npy": _sha256(tmp / f"{n}.npy") for n in ARRAYS}
+    meta["sha256"] = {f"{n}.npy": sha256(tmp / f"{n}.npy") for n in ARRAYS}
     (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
     if final.exists():
         shutil.rmtree(final)
@@ -473,7 +473,7 @@ def load_dataset(path, verify: bool = True) -> Dataset:
     if verify:
         for name in ARRAYS:
             f = path / f"{name}.npy"
-            if meta.get("sha256", {}).get(f.name) != _sha256(f):
+            if meta.get("sha256", {}).get(f.name) != sha256(f):
                 raise UserError(f"{f}: sha256 does not match meta.json (the file changed or is corrupt); "
                                 "collect it again")
         chunk = 1 << 20

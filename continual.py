@@ -2,7 +2,7 @@
 appendix 'Continual Fine-Tuning').
 
     python continual.py --method l2m --suite dmc6
-    python continual.py --method l2m --suite cw10 --preset small --eval-pretrain
+    python continual.py --method l2m --suite cw10 --preset small --eval-pretrain --identity-keys 100
     python continual.py --method ewc --suite cw10 --ewc-lambda 1e3
 
 Methods: `l2m` (Learning-to-Modulate: a pool of keys with LoRA modulators, selected per sample by the
@@ -11,8 +11,8 @@ the L2P prompt pools `l2p-pt`, `l2p-pret`, `l2p-pv2`, and full-model baselines `
 `ft-last+head`, `ewc`, `l2`. After each task every task of the sequence is evaluated; `results.json`
 holds the performance matrix (row i: after task i; column j: task j), the final average, and per-task
 forgetting (right after its own training minus at the end, as Wolczyk et al. 2021). `--eval-pretrain`
-also scores the pre-training tasks before and after (L2M then adds 100 keys that mean 'no modulation',
-trained on the pre-training data first: task-agnostic retention, section 3.3).
+also scores the pre-training tasks before and after; with `--identity-keys 100` L2M adds 100 keys that
+mean 'no modulation', trained on the pre-training data first (task-agnostic retention, section 3.3).
 Killed runs resume: finished tasks are kept, the current one continues from its checkpoint.
 """
 from __future__ import annotations
@@ -54,7 +54,8 @@ class ContinualConfig:
     modulator: str = "lora"       # L2M modulators: lora or ia3
     ewc_lambda: float = 1e4       # the penalty's weight for ewc and l2
     fisher_batches: int = 50      # minibatches whose squared gradients estimate EWC's Fisher
-    identity_keys: int = 100      # --eval-pretrain with l2m: extra keys meaning 'no modulation'
+    identity_keys: int = 0        # L2M: extra keys meaning 'no modulation', trained on the pre-training
+                                  # data first (the paper's task-agnostic retention: 100)
     identity_steps: int | None = None  # updates training them on the pre-training data (None: steps)
     bf16: bool = True
     seed: int = 0
@@ -65,8 +66,6 @@ PRESETS = {
     "small": dict(steps=1000, batch_size=128, eval_every=0, eval_episodes=3, fisher_batches=20, identity_steps=300),
     "paper": dict(),
 }
-DEFAULT_CHECKPOINT = {"tiny": "runs/pretrain/tiny/ckpt.pt", "small": "runs/pretrain/small/ckpt.pt",
-                      "paper": "runs/pretrain/paper/ckpt.pt"}
 
 
 def default_lr(method: str, tasks: list[str]) -> float:
@@ -186,6 +185,11 @@ def train_config(cfg: ContinualConfig, lr: float, out: Path, steps: int, data: s
 def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
         eval_pretrain: bool = False) -> dict:
     t0 = time.time()
+    if (out / "results.json").exists():  # finished before: keep it unless it lacks what is asked now
+        done = json.loads((out / "results.json").read_text())
+        if not eval_pretrain or "pretrain_after" in done:
+            print(f"{method}: complete in {out}, skipped", file=sys.stderr)
+            return done
     out.mkdir(parents=True, exist_ok=True)
     datasets = pretrain.load_datasets(tasks, data)
     net = pretrain.load_pretrained(pretrained)
@@ -202,7 +206,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                                    device, label="pre-training tasks, before")
             pretrain._write_json(path, ev)
         results["pretrain_before"] = json.loads(path.read_text())["aggregate"]
-    identity = cfg.identity_keys if eval_pretrain and method == "l2m" else 0
+    identity = cfg.identity_keys if method == "l2m" else 0
     forward_kwargs, extra_loss, act_kwargs = prepare(method, net, cfg, tasks, identity)
     lr = cfg.lr or default_lr(method, tasks)
     trainable, total = M.trainable_params(net)
@@ -259,10 +263,10 @@ def main(argv=None):
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
     p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined with '+'")
     p.add_argument("--tasks", help="comma-separated tasks in the order to learn them")
-    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/pretrain/<preset>/ckpt.pt)")
+    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
     p.add_argument("--preset", choices=list(PRESETS), default="small")
-    p.add_argument("--data", default="data")
-    p.add_argument("--out", default="runs/continual")
+    p.add_argument("--data", help="dataset root (default: data/<preset>)")
+    p.add_argument("--out", help="runs go to OUT/<suite>/<method>/ (default: runs/<preset>/continual)")
     p.add_argument("--eval-pretrain", action="store_true", help="also score the pre-training tasks before/after")
     for f in dataclasses.fields(ContinualConfig):
         flag, kind = "--" + f.name.replace("_", "-"), {"lr": float, "pool_size": int, "identity_steps": int}.get(f.name)
@@ -281,14 +285,16 @@ def main(argv=None):
     cfg = ContinualConfig(**{**PRESETS[args.preset], **{f.name: getattr(args, f.name)
                                                          for f in dataclasses.fields(ContinualConfig)
                                                          if getattr(args, f.name) is not None}})
-    pretrained = args.pretrained or DEFAULT_CHECKPOINT[args.preset]
+    pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
+    data, out = args.data or f"data/{args.preset}", Path(args.out or f"runs/{args.preset}/continual")
     if not Path(pretrained).exists():
         raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `bash reproduce.sh "
                                 f"{args.preset}` (or `python pretrain.py --preset {args.preset} --out "
                                 f"{Path(pretrained).parent}`)")
     name = args.suite or "tasks"
     for m in methods:
-        res = run(m, tasks, cfg, pretrained, args.data, Path(args.out) / name / m, args.eval_pretrain)
+        folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")
+        res = run(m, tasks, cfg, pretrained, data, out / name / folder, args.eval_pretrain)
         print(f"{m} on {name}: final {res['final']:.3f}, forgetting {res['mean_forgetting']:.3f}"
               + (f", pre-training {res['pretrain_before']} -> {res['pretrain_after']}" if args.eval_pretrain else ""))
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -64,14 +63,6 @@ MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-
 
 def default_lr(method: str) -> float:
     return 1e-3 if method in PROMPT_METHODS or method.startswith("l2p") else 1e-4
-
-
-def sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 24), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def check_task_fits(model, task: str, what: str = "the pre-trained model") -> None:
@@ -129,7 +120,7 @@ def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
     ft = pretrain.read_checkpoint(path, device)
     base = pretrained or ft["pretrained"]["path"]
     if ft["pretrained"]["sha256"] is not None:  # None: ft-mt-scratch has no base
-        if not Path(base).exists() or sha256(base) != ft["pretrained"]["sha256"]:
+        if not Path(base).exists() or collect.sha256(base) != ft["pretrained"]["sha256"]:
             raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 "
                                     f"{ft['pretrained']['sha256'][:12]}..., not {base}; pass that checkpoint")
         net = pretrain.load_pretrained(base, device)
@@ -154,7 +145,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str | No
         base_sha = None
     else:
         net = pretrain.load_pretrained(pretrained)
-        base_sha = sha256(pretrained)
+        base_sha = collect.sha256(pretrained)
     for t in tasks:
         check_task_fits(net, t)
     prepare(method, net, cfg)
@@ -193,12 +184,12 @@ def count_params(method: str, cfg: FinetuneConfig, size: str) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all'")
-    p.add_argument("--task", help="one task, e.g. hammer-v3")
+    p.add_argument("--task", help="a task, e.g. hammer-v3, or several comma-separated, fine-tuned one by one")
     p.add_argument("--suite", help="every task of a suite in turn (cw10, dmc6, or joined with '+')")
-    p.add_argument("--pretrained", default="runs/pretrain/small/ckpt.pt", help="pre-training checkpoint")
-    p.add_argument("--preset", choices=list(PRESETS), default="paper")
-    p.add_argument("--data", default="data")
-    p.add_argument("--out", default="runs/finetune")
+    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
+    p.add_argument("--preset", choices=list(PRESETS), default="small")
+    p.add_argument("--data", help="dataset root (default: data/<preset>)")
+    p.add_argument("--out", help="runs go to OUT/<method>/<task>/ (default: runs/<preset>/finetune)")
     p.add_argument("--resume", action="store_true", help="continue runs whose ckpt.pt exists")
     p.add_argument("--count-params", action="store_true", help="print trainable parameters as JSON and exit")
     for f in dataclasses.fields(FinetuneConfig):
@@ -220,6 +211,8 @@ def main(argv=None):
             print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))
         return
     tasks = collect.resolve_tasks(args.suite, args.task)
+    args.pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
+    args.data, args.out = args.data or f"data/{args.preset}", args.out or f"runs/{args.preset}/finetune"
     if not Path(args.pretrained).exists():
         raise collect.UserError(f"{args.pretrained}: no pre-trained checkpoint; make one with "
                                 f"`python pretrain.py --preset {args.preset} --out {Path(args.pretrained).parent}`")

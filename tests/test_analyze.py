@@ -103,7 +103,7 @@ def continual_run(root, suite, method, tasks, rng, seed=0, retention=False, **co
     matrix = rng.random((len(tasks), len(tasks))).tolist()
     forgetting = dict(zip(tasks, (np.diag(matrix) - np.array(matrix[-1])).tolist()))
     cfg = {"steps": 60, "lora_rank": 8, "query_token": "state", "query_layer": "embedding", "query_history": 5,
-           "modulator": "lora", "pool_size": None, "ewc_lambda": 1e4, "identity_keys": 100, "seed": seed, **config}
+           "modulator": "lora", "pool_size": None, "ewc_lambda": 1e4, "identity_keys": 0, "seed": seed, **config}
     res = {"method": method, "tasks": tasks, "config": cfg, "pretrained": "runs/pretrain/tiny/ckpt.pt",
            "matrix": matrix, "final": float(np.mean(matrix[-1])), "forgetting": forgetting, "mean_forgetting": 0.1,
            "mean_return": 500.0, "trainable_params": 10, "trainable_fraction": 0.01}

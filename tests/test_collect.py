@@ -139,7 +139,7 @@ def test_corrupt_datasets_name_the_file(tmp_path):
     arr[5, 0] = np.nan
     np.save(path / "actions.npy", arr)
     meta = json.loads((path / "meta.json").read_text())
-    meta["sha256"]["actions.npy"] = collect._sha256(path / "actions.npy")
+    meta["sha256"]["actions.npy"] = collect.sha256(path / "actions.npy")
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(UserError, match="actions.npy: non-finite"):
         collect.load_dataset(path)

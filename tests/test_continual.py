@@ -121,3 +121,17 @@ def test_cli_defaults_and_bad_input(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--method", "l2n"], capture_output=True,
                        text=True, cwd=ROOT)
     assert r.returncode == 2 and "valid methods: l2m, l2m-oracle" in r.stderr
+
+
+def test_identity_keys_and_pretrain_retention(base, tmp_path):
+    """--identity-keys: extra L2M keys trained on the pre-training data (only they train in that phase),
+    then the sequence; --eval-pretrain scores the pre-training tasks before and after."""
+    data, ckpt = base
+    res = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), tmp_path, eval_pretrain=True)
+    ident = torch.load(tmp_path / "00-identity-keys" / "state.pt", weights_only=True)
+    init = continual.M.ModulationPool(pretrain.load_pretrained(ckpt).cfg, size=6, n_identity=2)
+    assert ident["peft.keys"].shape == (8, init.keys.shape[1]) and bool(ident["peft.identity"][-2:].all())
+    assert torch.all(ident["peft.modulators.B.q"] == 0)  # no modulator trains while the identity keys do
+    assert set(res["pretrain_before"]) == set(res["pretrain_after"]) >= {"mean_return"}
+    again = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), tmp_path, eval_pretrain=True)
+    assert again == res  # a finished run is kept, not redone
