@@ -2,7 +2,8 @@
 machine that is busy with anything else spin-wait and run the tests several times slower."""
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")  # inherited by the scripts the tests start
+if not os.environ.get("OMP_NUM_THREADS", "").isdigit():
+    os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the scripts the tests start
 
 import torch  # noqa: E402
 
