@@ -47,13 +47,9 @@ def best_of(fns: dict, rounds=3, min_time=0.5):
 
 def bench_env():
     """Environment steps/s: the bare simulator, our unified-state wrapper, and scripted collection."""
-    from dm_control import suite
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-    raw = ALL_V3_ENVIRONMENTS["push-v3"]()
-    raw._partially_observable, raw._freeze_rand_vec, raw._set_task_called = False, False, True
-    raw.max_path_length = 200
+    raw = collect.make_env("push-v3").env   # the same simulator, configured alike, without our wrapper
     ours = collect.make_env("push-v3")
-    dmc, ours_dmc = suite.load("walker", "walk"), collect.make_env("walker-walk")
+    dmc, ours_dmc = collect.make_env("walker-walk").env, collect.make_env("walker-walk")
     a4, a6 = np.zeros(4), np.zeros(6)
     # every variant runs whole episodes from a reset: the same work per call
     rates = best_of({
