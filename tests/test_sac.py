@@ -2,7 +2,6 @@
 collection loop keeps the whole buffer and resumes exactly."""
 import copy
 import math
-import os
 
 import numpy as np
 import pytest
@@ -150,9 +149,6 @@ def test_network_shapes_follow_the_paper():
 
 @pytest.mark.parametrize("compile", [False, True])
 def test_fused_update_matches_plain_sac(compile):
-    if compile:
-        if os.environ.get("SAC_TEST_COMPILE", "1") == "0":
-            pytest.skip("compile test disabled")
     cfg = S.SACConfig(hidden=64, compile=compile, bf16=False)
     agent = S.SAC(11, 3, cfg, seed=0)
     ref = PlainSAC(11, 3, cfg)
@@ -191,8 +187,6 @@ def test_bf16_update_stays_close_to_fp32_and_keeps_fp32_masters():
 
 def test_compiled_bf16_matches_eager_bf16():
     """The compiled update keeps the bf16 weight copies in step with the fp32 masters."""
-    if os.environ.get("SAC_TEST_COMPILE", "1") == "0":
-        pytest.skip("compile test disabled")
     g = torch.Generator().manual_seed(0)
     batches = [random_batch(g, 64, 11, 3) for _ in range(8)]
     agents = [S.SAC(11, 3, S.SACConfig(hidden=64, compile=c, bf16=True), seed=0) for c in (False, True)]
