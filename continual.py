@@ -268,13 +268,8 @@ def main(argv=None):
     p.add_argument("--data", help="dataset root (default: data/<preset>)")
     p.add_argument("--out", help="runs go to OUT/<suite>/<method>/ (default: runs/<preset>/continual)")
     p.add_argument("--eval-pretrain", action="store_true", help="also score the pre-training tasks before/after")
-    for f in dataclasses.fields(ContinualConfig):
-        flag, kind = "--" + f.name.replace("_", "-"), {"lr": float, "pool_size": int, "identity_steps": int}.get(f.name)
-        if isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
-        else:
-            choices = {"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")}.get(f.name)
-            p.add_argument(flag, type=kind or type(f.default), default=None, choices=choices)
+    pretrain.add_config_flags(p, ContinualConfig, types={"lr": float, "pool_size": int, "identity_steps": int},
+                              choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
     if any(m not in METHODS for m in methods):
@@ -282,9 +277,7 @@ def main(argv=None):
     if not args.suite and not args.tasks:
         args.suite = "dmc6"
     tasks = collect.resolve_tasks(args.suite, args.tasks)
-    cfg = ContinualConfig(**{**PRESETS[args.preset], **{f.name: getattr(args, f.name)
-                                                         for f in dataclasses.fields(ContinualConfig)
-                                                         if getattr(args, f.name) is not None}})
+    cfg = ContinualConfig(**pretrain.config_values(args, ContinualConfig, PRESETS[args.preset]))
     pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
     data, out = args.data or f"data/{args.preset}", Path(args.out or f"runs/{args.preset}/continual")
     if not Path(pretrained).exists():

@@ -192,20 +192,13 @@ def main(argv=None):
     p.add_argument("--out", help="runs go to OUT/<method>/<task>/ (default: runs/<preset>/finetune)")
     p.add_argument("--resume", action="store_true", help="continue runs whose ckpt.pt exists")
     p.add_argument("--count-params", action="store_true", help="print trainable parameters as JSON and exit")
-    for f in dataclasses.fields(FinetuneConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
-        else:
-            p.add_argument(flag, type=float if f.name == "lr" else type(f.default), default=None)
+    pretrain.add_config_flags(p, FinetuneConfig, types={"lr": float})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]
     if unknown:
         raise collect.UserError(f"unknown method {unknown[0]!r}; valid methods: {', '.join(SINGLE + MULTI)}, all")
-    cfg = FinetuneConfig(**{**PRESETS[args.preset], **{f.name: getattr(args, f.name)
-                                                       for f in dataclasses.fields(FinetuneConfig)
-                                                       if getattr(args, f.name) is not None}})
+    cfg = FinetuneConfig(**pretrain.config_values(args, FinetuneConfig, PRESETS[args.preset]))
     if args.count_params:
         for m in methods:
             print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))

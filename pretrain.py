@@ -481,22 +481,35 @@ def load_pretrained(path, device="cpu") -> M.MDDT:
 
 # ----------------------------------------------------------------------------------------------------
 
+def add_config_flags(parser, cls, types=None, choices=None) -> None:
+    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x), default None = not given.
+    types: field -> type where the default (None) does not tell it; choices: field -> allowed values."""
+    types, choices = types or {}, choices or {}
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
+        help = f.metadata.get("help")
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help)
+        else:
+            parser.add_argument(flag, type=kind, default=None, choices=choices.get(f.name), help=help)
+
+
+def config_values(args, cls, preset: dict) -> dict:
+    """dataclass defaults < preset < the flags that were given."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name) is not None}
+    return {**preset, **given}
+
+
 def parse_config(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     """dataclass defaults < --preset < flags. Every TrainConfig field is a --flag (bools: --x / --no-x)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", choices=list(PRESETS), help="tiny: seconds, for tests; small: ~1 h on a "
                    "2-core CPU; paper: the paper's settings (the defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
-    for f in dataclasses.fields(TrainConfig):
-        flag, kind = "--" + f.name.replace("_", "-"), type(f.default) if f.default is not None else str
-        if kind is bool:
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=f.metadata["help"])
-        else:
-            choices = {"model_size": list(M.SIZES), "action_head": ["ce", "mse"]}.get(f.name)
-            p.add_argument(flag, type=kind, default=None, choices=choices, help=f.metadata["help"])
+    add_config_flags(p, TrainConfig, choices={"model_size": list(M.SIZES), "action_head": ["ce", "mse"]})
     args = p.parse_args(argv)
-    flags = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
-    values = {**PRESETS.get(args.preset, {}), **{k: v for k, v in flags.items() if v is not None}}
+    values = config_values(args, TrainConfig, PRESETS.get(args.preset, {}))
     if args.tasks and args.suite is None:  # --tasks replaces the default suite
         values["suite"] = None
     return TrainConfig(**values), args
