@@ -8,7 +8,8 @@ Sections: `env` (our environment code and scripted collection vs raw simulator s
 (sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC updates/s at the
 paper's network widths), `train` (MDDT training tokens/s and the fraction of this machine's matmul peak),
 `decode` (batched KV-cached acting vs one environment at a time without a cache), `eval` (end-to-end
-evaluation as a fraction of raw simulator speed).
+evaluation as a fraction of raw simulator speed), `l2m` (an L2M training step and L2M decoding relative to
+single-task LoRA).
 """
 import argparse
 import json
@@ -178,7 +179,8 @@ def bench_train(sizes=("small", "40M"), batch=32, steps=4):
 
 def bench_decode(size="small", n_envs=50):
     """One environment step's actions for n_envs environments: batched KV-cached `act` against one
-    environment at a time recomputing the whole context for every action dim (how the authors' code acts)."""
+    environment at a time recomputing the whole context for every action dim (how the authors' code acts),
+    both in fp32 and both under bf16 autocast (evaluate()'s default where AMX or a GPU has bf16)."""
     import model as M
     net = M.MDDT(M.config_for(size)).eval()
     B, T = n_envs, 5
@@ -187,14 +189,23 @@ def bench_decode(size="small", n_envs=50):
          "act_mask": torch.arange(6) < torch.tensor([4, 6, 1, 2, 6] * (B // 5))[:, None]}
     one = [{k: v[i:i + 1] for k, v in x.items()} for i in range(B)]
     assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))  # same actions
-    batched = timed(lambda: net.act(**x))
-    single = timed(lambda: [net.act_reference(**o) for o in one], min_time=3.0)
-    return {"size": size, "envs": B, "batched_cached_steps_per_s": batched, "one_at_a_time_steps_per_s": single,
-            "eval_speedup": batched / single}
+    out = {"size": size, "envs": B}
+    for dtype in ("fp32", "bf16"):
+        with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
+            batched = timed(lambda: net.act(**x))
+            single = timed(lambda: [net.act_reference(**o) for o in one], min_time=3.0)
+        out |= {f"{dtype}_batched_cached_steps_per_s": batched, f"{dtype}_one_at_a_time_steps_per_s": single,
+                f"{dtype}_speedup": batched / single}
+    # the share of the work the cache can remove: rows through the trunk per environment step
+    k = x["act_mask"].sum(1).float().mean().item()
+    ctx = T * M.TOKENS_PER_STEP
+    out["token_rows_ratio"] = k * ctx / (ctx - 7 + k - 1)  # full window per dim vs 38-token prefix + k-1 actions
+    out["eval_speedup"] = out["fp32_speedup"]  # same model, same inputs, same dtype
+    return out
 
 
 def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"),
-               episodes=4):
+               episodes=10):
     """End-to-end evaluation (pretrain.evaluate: environments + KV-cached decoding) in environment steps/s,
     as a fraction of stepping the same environments with random actions (the simulator's limit)."""
     import model as M
@@ -209,15 +220,77 @@ def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "d
         while not vec.done.all():
             vec.step(np.random.uniform(-1, 1, (len(names), collect.MAX_ACT_DIM)))
     sim = steps * timed(raw, min_time=0.1)
-    t0 = time.perf_counter()
-    pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0, bf16=False, label="bench eval")
-    ours = steps / (time.perf_counter() - t0)
-    return {"size": size, "envs": len(names), "sim_steps_per_s": sim, "eval_steps_per_s": ours,
-            "eval_sim_fraction": ours / sim}
+    out = {"size": size, "envs": len(names), "sim_steps_per_s": sim}
+    for dtype in ("fp32", "bf16"):
+        t0 = time.perf_counter()
+        pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0, bf16=dtype == "bf16",
+                          label="bench eval")
+        out[f"{dtype}_eval_steps_per_s"] = steps / (time.perf_counter() - t0)
+        out[f"{dtype}_eval_sim_fraction"] = out[f"{dtype}_eval_steps_per_s"] / sim
+    out["eval_sim_fraction"] = out["bf16_eval_sim_fraction"]  # pretrain.py's default on bf16 hardware
+    return out
+
+
+def bench_l2m(size="small", batch=128, n_envs=50):
+    """What the modulation pool costs (continual.py): an L2M training step (query, key selection, a different
+    LoRA per sample) and L2M decoding, each relative to plain single-task LoRA (finetune.py) on the same model,
+    batch and inputs. The ratio is the price of task-agnostic routing over knowing the task."""
+    import continual
+    import finetune
+    import model as M
+    rng = np.random.default_rng(0)
+
+    def inputs(B, T):
+        return {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1,
+                "rewards": torch.rand(B, T), "rtg": torch.rand(B, T),
+                "timesteps": torch.from_numpy(rng.integers(0, 200, (B, T))),
+                "act_mask": torch.arange(6) < torch.tensor([4, 6, 1, 2])[torch.arange(B) % 4, None]}
+
+    nets = {}
+    for name in ("lora", "l2m"):
+        torch.manual_seed(0)
+        net = M.MDDT(M.config_for(size))
+        if name == "lora":
+            finetune.prepare("lora", net, finetune.FinetuneConfig())
+            kw, extra = finetune.method_kwargs(net), None
+        else:
+            kw, extra, _ = continual.prepare("l2m", net, continual.ContinualConfig(), ["a"])
+            kw.state["task"] = 0
+            for B in net.peft.modulators.B.values():  # as if trained: every sample's LoRA differs
+                B.data.normal_(0.0, 0.02)
+        nets[name] = net, kw, extra, net.configure_optimizer(0.0, 1e-4)
+    mb, x = inputs(batch, 5), inputs(n_envs, 5)
+
+    def train_step(name):
+        net, kw, extra, opt = nets[name]
+        with torch.autocast("cpu", torch.bfloat16):
+            pred = net(**mb, **kw(mb))
+        loss = net.loss(pred.float(), mb["actions"], mb["act_mask"])
+        (loss + (extra(net, mb, pred) if extra else 0)).backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+
+    @torch.no_grad()
+    def decode(name):
+        net, kw, _, _ = nets[name]
+        net.eval()
+        with torch.autocast("cpu", torch.bfloat16):
+            net.act(**x, **kw(x))
+        net.train()
+
+    rates = best_of({"lora_train_steps_per_s": lambda: train_step("lora"),
+                     "l2m_train_steps_per_s": lambda: train_step("l2m"),
+                     "lora_decode_steps_per_s": lambda: decode("lora"),
+                     "l2m_decode_steps_per_s": lambda: decode("l2m")}, min_time=2.0)
+    nets["l2m"][0].peft.eval()
+    picked = nets["l2m"][0].peft(nets["l2m"][0], x)[1]["idx"].unique().numel()
+    return {"size": size, "batch": batch, "envs": n_envs, "dtype": "bf16", **rates, "l2m_keys_used_in_decode": picked,
+            "l2m_train_step_cost_vs_lora": rates["lora_train_steps_per_s"] / rates["l2m_train_steps_per_s"],
+            "l2m_decode_cost_vs_lora": rates["lora_decode_steps_per_s"] / rates["l2m_decode_steps_per_s"]}
 
 
 SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "train": bench_train,
-            "decode": bench_decode, "eval": bench_eval}
+            "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m}
 
 
 def main():

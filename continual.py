@@ -63,7 +63,9 @@ class ContinualConfig:
 
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4, identity_steps=20),
-    "small": dict(steps=1000, batch_size=128, eval_every=0, eval_episodes=3, fisher_batches=20, identity_steps=300),
+    # ~6 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations of the
+    # whole sequence ~12 s): 0.02% of the paper's samples per task, at the paper's learning rates
+    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10, identity_steps=150),
     "paper": dict(),
 }
 
@@ -199,12 +201,15 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     pre_data = pretrain.load_datasets(pre_tasks, data) if pre_tasks else {}
     results = {"method": method, "tasks": tasks, "config": dataclasses.asdict(cfg), "pretrained": pretrained}
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    if eval_pretrain:  # the base model on its own pre-training tasks, before any fine-tuning
-        path = out / "pretrain_before.json"
-        if not path.exists():
+    bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))
+    if eval_pretrain:  # the base model on its own pre-training tasks, before any fine-tuning: the same for every
+        # method, so it is scored once per checkpoint and setting, beside the methods' folders
+        key = dict(pretrained_sha256=collect.sha256(pretrained), episodes=cfg.eval_episodes, seed=cfg.seed, bf16=bf16)
+        path = out.parent / "pretrain_before.json"
+        if not path.exists() or json.loads(path.read_text()).get("key") != key:
             ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000,
-                                   device, label="pre-training tasks, before")
-            pretrain._write_json(path, ev)
+                                   device, bf16, label="pre-training tasks, before")
+            pretrain._write_json(path, dict(ev, key=key))
         results["pretrain_before"] = json.loads(path.read_text())["aggregate"]
     identity = cfg.identity_keys if method == "l2m" else 0
     forward_kwargs, extra_loss, act_kwargs = prepare(method, net, cfg, tasks, identity)
@@ -250,7 +255,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                    trainable_params=trainable, trainable_fraction=trainable / total)
     if eval_pretrain:
         ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000, device,
-                               act_kwargs=act_kwargs, label="pre-training tasks, after")
+                               bf16, act_kwargs=act_kwargs, label="pre-training tasks, after")
         results["pretrain_after"] = ev["aggregate"]
         pretrain._write_json(out / "pretrain_after.json", ev)
     results["wall_s"] = round(time.time() - t0, 1)

@@ -34,12 +34,15 @@ SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tu
           "p-tuning-v2"]
 MULTI = ["ft-mt-scratch", "ft-mt-pretrained"]
 PROMPT_METHODS = {"prompt-tuning", "prefix-tuning", "p-tuning-v2"}
+# the multi-task baselines train 1M updates on the 16 tasks of CW10 + DMC6 (appendix 'Single-Task
+# Fine-Tuning'): 62.5K per task, 5/8 of a single-task run's 100K. Any --steps keeps that ratio.
+MT_STEPS_PER_TASK = 0.625
 
 
 @dataclass
 class FinetuneConfig:
     """The paper's settings (appendix 'Single-Task Fine-Tuning'); PRESETS and flags override them."""
-    steps: int = 100_000          # updates per task (multi-task baselines: 1M over all tasks)
+    steps: int = 100_000          # updates per task (multi-task baselines: MT_STEPS_PER_TASK of it per task)
     batch_size: int = 256         # the paper's continual batch size; its single-task one is not stated
     lr: float | None = None       # None: 1e-4, or 1e-3 for the prompt methods (appendix)
     eval_every: int = 10_000
@@ -55,7 +58,9 @@ class FinetuneConfig:
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
-    "small": dict(steps=2000, batch_size=128, eval_every=1000, eval_episodes=3),
+    # ~2 min per task and method on one CPU core (~5 updates/s at batch 32, the small model): 0.5% of the
+    # paper's updates at the paper's learning rates
+    "small": dict(steps=500, batch_size=32, eval_every=250, eval_episodes=3),
     "paper": dict(),
 }
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
@@ -151,11 +156,12 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str | No
     prepare(method, net, cfg)
     trainable, total = M.trainable_params(net)
     lr = cfg.lr or default_lr(method)
+    steps = round(cfg.steps * MT_STEPS_PER_TASK * len(tasks)) if method in MULTI else cfg.steps
     tcfg = pretrain.TrainConfig(
-        suite=None, tasks=",".join(tasks), data=data, out=str(out), steps=cfg.steps, batch_size=cfg.batch_size,
+        suite=None, tasks=",".join(tasks), data=data, out=str(out), steps=steps, batch_size=cfg.batch_size,
         lr=lr, min_lr=lr, warmup_steps=0,  # a constant learning rate: the appendix names no schedule
-        eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes, log_every=max(1, min(100, cfg.steps // 20)),
-        ckpt_every=max(1, min(10_000, cfg.steps)), bf16=cfg.bf16, seed=cfg.seed, dropout=net.cfg.dropout,
+        eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes, log_every=max(1, min(100, steps // 20)),
+        ckpt_every=max(1, min(10_000, steps)), bf16=cfg.bf16, seed=cfg.seed, dropout=net.cfg.dropout,
         model_size="custom")
     kw = method_kwargs(net)
     print(f"finetune {method} on {','.join(tasks)}: {trainable:,} of {total:,} parameters train "

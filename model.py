@@ -90,11 +90,14 @@ class Attention(nn.Module):
         self.n_head, self.dropout = cfg.n_head, cfg.dropout
         self.resid_drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x, mod=None, past=None):
-        """past: (k, v) each (B, n_head, S, head_dim) seen by every query: a prefix or a KV cache."""
-        B, L, d = x.shape
-        heads = lambda t: t.view(B, L, self.n_head, d // self.n_head).transpose(1, 2)
-        q, k, v = heads(self.q(x, mod)), heads(self.k(x, mod)), heads(self.v(x, mod))
+    def forward(self, x, mod=None, past=None, last_only=False):
+        """past: (k, v) each (B, n_head, S, head_dim) seen by every query: a prefix or a KV cache.
+        last_only: the output of the last token alone (keys and values still of every token)."""
+        B, _, d = x.shape
+        heads = lambda t: t.view(B, t.shape[1], self.n_head, d // self.n_head).transpose(1, 2)
+        q = heads(self.q(x[:, -1:] if last_only else x, mod))
+        k, v = heads(self.k(x, mod)), heads(self.v(x, mod))
+        L = q.shape[2]
         if past is not None:
             k, v = torch.cat([past[0], k], 2), torch.cat([past[1], v], 2)
         S = k.shape[2]
@@ -126,9 +129,9 @@ class Block(nn.Module):
         self.ln_1, self.attn = nn.LayerNorm(cfg.n_embd), Attention(cfg)
         self.ln_2, self.mlp = nn.LayerNorm(cfg.n_embd), MLP(cfg)
 
-    def forward(self, x, mod=None, past=None):
-        a, kv = self.attn(self.ln_1(x), mod, past)
-        x = x + a
+    def forward(self, x, mod=None, past=None, last_only=False):
+        a, kv = self.attn(self.ln_1(x), mod, past, last_only)
+        x = (x[:, -1:] if last_only else x) + a
         return x + self.mlp(self.ln_2(x), mod), kv
 
 
@@ -189,13 +192,15 @@ class MDDT(nn.Module):
         x = x + self.time_emb(timesteps)[:, :, None]
         return x.reshape(B, T * TOKENS_PER_STEP, -1)
 
-    def trunk(self, x, mod=None, past=None, return_hidden=False):
+    def trunk(self, x, mod=None, past=None, return_hidden=False, last_only=False):
         """x (B, L, d) embedded tokens -> (ln_f output, per-layer (k, v), hidden states or None).
-        past: per-layer (k, v) or None, visible to every token (prefixes or a KV cache)."""
+        past: per-layer (k, v) or None, visible to every token (prefixes or a KV cache).
+        last_only: the output at the last token alone, (B, 1, d): its final block computes the queries,
+        attention output and MLP of that token only (every other token just gives keys and values)."""
         x = self.drop(x)
         hidden, kvs = [x] if return_hidden else None, []
         for i, block in enumerate(self.blocks):
-            x, kv = block(x, mod, past[i] if past is not None else None)
+            x, kv = block(x, mod, past[i] if past is not None else None, last_only and i == len(self.blocks) - 1)
             kvs.append(kv)
             if return_hidden:
                 hidden.append(x)
@@ -274,7 +279,7 @@ class MDDT(nn.Module):
         x = self.embed(states, actions, rewards, rtg, timesteps, act_mask)[:, :TOKENS_PER_STEP * (T - 1) + 2]
         if prompt is not None:
             x = torch.cat([prompt, x], 1)
-        h, cache, _ = self.trunk(x, mod, prefix)
+        h, cache, _ = self.trunk(x, mod, prefix, last_only=True)  # only the RTG token's output is needed
         k, t_emb = int(act_mask.sum(1).max()), self.time_emb(timesteps[:, -1])[:, None]
         out, logits = torch.zeros(B, self.cfg.act_dim, device=states.device), []
         for j in range(k):

@@ -125,13 +125,19 @@ def test_cli_defaults_and_bad_input(tmp_path):
 
 def test_identity_keys_and_pretrain_retention(base, tmp_path):
     """--identity-keys: extra L2M keys trained on the pre-training data (only they train in that phase),
-    then the sequence; --eval-pretrain scores the pre-training tasks before and after."""
+    then the sequence; --eval-pretrain scores the pre-training tasks before (once per checkpoint, shared by
+    the methods of a suite) and after."""
     data, ckpt = base
-    res = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), tmp_path, eval_pretrain=True)
-    ident = torch.load(tmp_path / "00-identity-keys" / "state.pt", weights_only=True)
+    out = tmp_path / "l2m"
+    res = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), out, eval_pretrain=True)
+    ident = torch.load(out / "00-identity-keys" / "state.pt", weights_only=True)
     init = continual.M.ModulationPool(pretrain.load_pretrained(ckpt).cfg, size=6, n_identity=2)
     assert ident["peft.keys"].shape == (8, init.keys.shape[1]) and bool(ident["peft.identity"][-2:].all())
     assert torch.all(ident["peft.modulators.B.q"] == 0)  # no modulator trains while the identity keys do
     assert set(res["pretrain_before"]) == set(res["pretrain_after"]) >= {"mean_return"}
-    again = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), tmp_path, eval_pretrain=True)
+    again = continual.run("l2m", SEQ, tiny_cfg(identity_keys=2), str(ckpt), str(data), out, eval_pretrain=True)
     assert again == res  # a finished run is kept, not redone
+    before = tmp_path / "pretrain_before.json"
+    stamp = before.stat().st_mtime_ns
+    ft = continual.run("ft", SEQ, tiny_cfg(), str(ckpt), str(data), tmp_path / "ft", eval_pretrain=True)
+    assert ft["pretrain_before"] == res["pretrain_before"] and before.stat().st_mtime_ns == stamp  # reused

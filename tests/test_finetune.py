@@ -117,3 +117,24 @@ def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
     with pytest.raises(collect.UserError, match="fine-tuned from a checkpoint with sha256"):
         finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt", pretrained=other)
     finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt")  # its own base loads
+
+
+@pytest.mark.parametrize("method", finetune.MULTI)
+def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
+    """One model on every task at once, for 5/8 of the single-task updates per task (the paper's 1M
+    updates on 16 tasks vs 100K per task); ft-mt-scratch starts from fresh weights, ft-mt-pretrained
+    from the checkpoint."""
+    data, ckpt = base
+    cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=0, eval_episodes=1, bf16=False)
+    ev = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data), tmp_path)
+    assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and ev["trainable_fraction"] == 1.0
+    steps = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert max(steps) == 10  # round(8 * 0.625 * 2)
+    state = torch.load(tmp_path / "finetuned.pt", weights_only=True)
+    assert (state["pretrained"]["sha256"] is None) == (method == "ft-mt-scratch")
+    net = finetune.load_finetuned(tmp_path / "finetuned.pt")
+    pre = pretrain.load_pretrained(ckpt).state_dict()
+    moved = {k: (net.state_dict()[k] - v).abs().max().item() for k, v in pre.items() if v.is_floating_point()}
+    assert max(moved.values()) > 0  # every weight trains
+    if method == "ft-mt-scratch":  # fresh weights: far from the pre-trained ones, not a few updates away
+        assert moved["blocks.0.attn.q.weight"] > 0.05
