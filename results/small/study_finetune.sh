@@ -5,5 +5,6 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 tasks=hammer-v3,cartpole-swingup,push-wall-v3,reacher-easy
-for t in ${tasks//,/ }; do python finetune.py --method all --task "$t" --preset small; done
+for t in hammer-v3 cartpole-swingup; do python finetune.py --method all --task "$t" --preset small; done
 for m in ft-mt-pretrained ft-mt-scratch; do python finetune.py --method "$m" --task "$tasks" --preset small; done
+for t in push-wall-v3 reacher-easy; do python finetune.py --method all --task "$t" --preset small; done
