@@ -43,7 +43,8 @@ class ContinualConfig:
     """The paper's settings (appendix 'Continual Fine-Tuning'); PRESETS and flags override them."""
     steps: int = 100_000          # updates per task
     batch_size: int = 256
-    lr: float | None = None       # None: l2m 5e-5 on CW10 / 1e-4 on DMC6, L2P 1e-3, the rest 1e-4
+    lr: float | None = None       # None: l2m 5e-5 on CW10 / 1e-4 on DMC6, L2P 1e-3, the rest 1e-4; x lr_scale
+    lr_scale: float = 1.0         # multiplies those defaults; preset small: 10, for its few updates
     eval_every: int = 50_000      # every task of the sequence, every 50K updates
     eval_episodes: int = 10
     pool_size: int | None = None  # None: 30 for L2M, 100 for L2P
@@ -63,9 +64,10 @@ class ContinualConfig:
 
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4, identity_steps=20),
-    # ~6 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations of the
-    # whole sequence ~12 s): 0.02% of the paper's samples per task, at the paper's learning rates
-    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10, identity_steps=150),
+    # ~7 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations of the
+    # whole sequence ~15 s): 0.02% of the paper's samples per task, so 10x the paper's learning rates
+    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10, identity_steps=150,
+                  lr_scale=10.0),
     "paper": dict(),
 }
 
@@ -213,7 +215,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
         results["pretrain_before"] = json.loads(path.read_text())["aggregate"]
     identity = cfg.identity_keys if method == "l2m" else 0
     forward_kwargs, extra_loss, act_kwargs = prepare(method, net, cfg, tasks, identity)
-    lr = cfg.lr or default_lr(method, tasks)
+    lr = cfg.lr or default_lr(method, tasks) * cfg.lr_scale
     trainable, total = M.trainable_params(net)
     print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters train, lr {lr:g}",
           file=sys.stderr)

@@ -44,7 +44,8 @@ class FinetuneConfig:
     """The paper's settings (appendix 'Single-Task Fine-Tuning'); PRESETS and flags override them."""
     steps: int = 100_000          # updates per task (multi-task baselines: MT_STEPS_PER_TASK of it per task)
     batch_size: int = 256         # the paper's continual batch size; its single-task one is not stated
-    lr: float | None = None       # None: 1e-4, or 1e-3 for the prompt methods (appendix)
+    lr: float | None = None       # None: 1e-4, or 1e-3 for the prompt methods (appendix), times lr_scale
+    lr_scale: float = 1.0         # multiplies those defaults; preset small: 10, for 0.5% of the updates
     eval_every: int = 10_000
     eval_episodes: int = 10
     lora_rank: int = 8
@@ -59,8 +60,8 @@ class FinetuneConfig:
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
     # ~2 min per task and method on one CPU core (~5 updates/s at batch 32, the small model): 0.5% of the
-    # paper's updates at the paper's learning rates
-    "small": dict(steps=500, batch_size=32, eval_every=250, eval_episodes=3),
+    # paper's updates, so 10x its learning rates (at 1x, 500 updates leave LoRA's greedy actions unchanged)
+    "small": dict(steps=500, batch_size=32, eval_every=250, eval_episodes=3, lr_scale=10.0),
     "paper": dict(),
 }
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
@@ -155,7 +156,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str | No
         check_task_fits(net, t)
     prepare(method, net, cfg)
     trainable, total = M.trainable_params(net)
-    lr = cfg.lr or default_lr(method)
+    lr = cfg.lr or default_lr(method) * cfg.lr_scale
     steps = round(cfg.steps * MT_STEPS_PER_TASK * len(tasks)) if method in MULTI else cfg.steps
     tcfg = pretrain.TrainConfig(
         suite=None, tasks=",".join(tasks), data=data, out=str(out), steps=steps, batch_size=cfg.batch_size,
