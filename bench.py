@@ -135,6 +135,16 @@ def bench_sac():
 
 # ---- the MDDT: training throughput, action decoding, evaluation (model.py, pretrain.py) ----------------
 
+def mddt_inputs(B, T=5, act_dims=(4, 6, 1, 2, 6), seed=0):
+    """Random MDDT inputs: B sequences of T timesteps, tasks with these action dims in turn."""
+    g = torch.Generator().manual_seed(seed)
+    dims = torch.tensor(act_dims)[torch.arange(B) % len(act_dims)]
+    return {"states": torch.randn(B, T, 204, generator=g), "actions": torch.rand(B, T, 6, generator=g) * 2 - 1,
+            "rewards": torch.rand(B, T, generator=g), "rtg": torch.rand(B, T, generator=g),
+            "timesteps": torch.randint(0, 200, (B, T), generator=g).sort(1).values,
+            "act_mask": torch.arange(6) < dims[:, None]}
+
+
 def matmul_peak(dtype, n=4096):
     """This machine's matmul FLOP/s in `dtype`: the ceiling the training figures are a fraction of."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
@@ -150,19 +160,17 @@ def train_flops_per_token(cfg):
     return 6 * n_matmul + 12 * L * T * d
 
 
-def bench_train(sizes=("small", "40M"), batch=32, steps=4):
+def bench_train(sizes=("small", "40M"), batch=32):
+    """Training tokens/s of the MDDT at each size in fp32 and under bf16 autocast, and the matmul FLOP/s
+    that means (train_flops_per_token) as a fraction of this machine's measured peak in the same dtype."""
     import model as M
-    import pretrain
     out, peaks = [], {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
-    rng = np.random.default_rng(0)
     for size in sizes:
         cfg = M.config_for(size)
         net = M.MDDT(cfg)
         opt = net.configure_optimizer()
         B, T = batch, cfg.context
-        mb = {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1, "rewards": torch.rand(B, T),
-              "rtg": torch.rand(B, T), "timesteps": torch.from_numpy(rng.integers(0, 200, (B, T))),
-              "act_mask": torch.ones(B, 6, dtype=torch.bool)}
+        mb = mddt_inputs(B, T, act_dims=(6,))
         for dtype in ("fp32", "bf16"):
             def step():
                 with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
@@ -184,9 +192,7 @@ def bench_decode(size="small", n_envs=50):
     import model as M
     net = M.MDDT(M.config_for(size)).eval()
     B, T = n_envs, 5
-    x = {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1, "rewards": torch.rand(B, T),
-         "rtg": torch.rand(B, T), "timesteps": torch.arange(T).repeat(B, 1),
-         "act_mask": torch.arange(6) < torch.tensor([4, 6, 1, 2, 6] * (B // 5))[:, None]}
+    x = mddt_inputs(B, T)
     one = [{k: v[i:i + 1] for k, v in x.items()} for i in range(B)]
     assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))  # same actions
     out = {"size": size, "envs": B}
@@ -238,14 +244,6 @@ def bench_l2m(size="small", batch=128, n_envs=50):
     import continual
     import finetune
     import model as M
-    rng = np.random.default_rng(0)
-
-    def inputs(B, T):
-        return {"states": torch.randn(B, T, 204), "actions": torch.rand(B, T, 6) * 2 - 1,
-                "rewards": torch.rand(B, T), "rtg": torch.rand(B, T),
-                "timesteps": torch.from_numpy(rng.integers(0, 200, (B, T))),
-                "act_mask": torch.arange(6) < torch.tensor([4, 6, 1, 2])[torch.arange(B) % 4, None]}
-
     nets = {}
     for name in ("lora", "l2m"):
         torch.manual_seed(0)
@@ -259,7 +257,7 @@ def bench_l2m(size="small", batch=128, n_envs=50):
             for B in net.peft.modulators.B.values():  # as if trained: every sample's LoRA differs
                 B.data.normal_(0.0, 0.02)
         nets[name] = net, kw, extra, net.configure_optimizer(0.0, 1e-4)
-    mb, x = inputs(batch, 5), inputs(n_envs, 5)
+    mb, x = mddt_inputs(batch), mddt_inputs(n_envs, seed=1)
 
     def train_step(name):
         net, kw, extra, opt = nets[name]
