@@ -213,12 +213,18 @@ def find_runs(root: Path, notes: list) -> dict:
         if res.get("pretrained"):
             config["pretrained"] = os.path.normpath(res["pretrained"])
         final = np.array(res["matrix"], dtype=float)[-1]  # None (no normalized score) becomes NaN
+        # the same matrix in returns, from each task's done.json: forgetting that success rates of 0 cannot show
+        done = [read_json(path.parent / f"{i + 1:02d}-{t}" / "done.json") or {} for i, t in enumerate(tasks)]
+        ret_forgetting = (float(continual.forgetting([[d["eval"]["tasks"][t]["return"] for t in tasks]
+                                                      for d in done]).mean())
+                          if all("eval" in d for d in done) else None)
         suite = next((s for s, ts in collect.SUITES.items() if ts == tasks), path.parent.parent.name)  # or --tasks
         runs["continual"].append(dict(
             method=res["method"], suite=suite,
             seed=config.get("seed", 0), config=config, tasks=tasks, final=dict(zip(tasks, final)),
             forgetting={t: nan(res["forgetting"][t]) for t in tasks}, ret=res.get("mean_return"),
             fraction=res.get("trainable_fraction"), before=res.get("pretrain_before"), after=res.get("pretrain_after"),
+            ret_forgetting=ret_forgetting,
             path=path.parent))
     for done in sorted(root.rglob("done.json")):  # continual.py writes one per finished task
         run = done.parent.parent
@@ -483,19 +489,20 @@ def report_continual(recs, out, resamples, written, notes):
         rows.append([suite, label, len(final), seeds_text(final), stat, paper[i] if paper else None,
                      float(np.mean([r["ret"] for r in rs if r["ret"] is not None] or [np.nan])),
                      paper[i + 1] if paper else None, fstat, paper[i + 2] if paper else None,
+                     float(np.mean([r["ret_forgetting"] for r in rs if r["ret_forgetting"] is not None] or [np.nan])),
                      float(np.mean([r["fraction"] for r in rs if r["fraction"] is not None] or [np.nan])),
-                     *[mean_of(rs, side, key) for key in ("metaworld_success_rate", "dmcontrol_normalized_score")
-                       for side in ("before", "after")]])
+                     *[mean_of(rs, side, key) for key in ("metaworld_success_rate", "dmcontrol_normalized_score",
+                                                          "mean_return") for side in ("before", "after")]])
         task_rows += [[suite, label, r["seed"], t, r["final"][t], r["forgetting"][t]] for r in rs for t in r["tasks"]]
         if not rs[0]["variant"] and stat is not None:
             figs[suite].append((label, stat, fstat, paper and paper[i], paper and paper[i + 2]))
     write_table(out, "continual", ["suite", "method", "tasks", "seeds", "final score IQM [95% CI]", "paper",
                                    "mean reward", "paper reward", "forgetting IQM [95% CI]", "paper forgetting",
-                                   "trainable fraction", "pre-training MT before", "after", "pre-training DMC before",
-                                   "after"], rows,
+                                   "reward forgetting", "trainable fraction", "pre-training MT before", "after",
+                                   "pre-training DMC before", "after", "pre-training reward before", "after"], rows,
                 "Continual fine-tuning (section 3.3): score on every task after the last one, forgetting (right after "
-                "its own training minus at the end), mean reward at the end, pre-training tasks before/after "
-                "(--eval-pretrain). " + ci_note(resamples), written)
+                "its own training minus at the end), mean reward at the end, the same forgetting in returns (mean "
+                "over tasks), pre-training tasks before/after (--eval-pretrain). " + ci_note(resamples), written)
     write_table(out, "continual_per_task", ["suite", "method", "seed", "task", "final score", "forgetting"], task_rows,
                 "Continual fine-tuning, per task and seed.", written)
     for suite in PAPER_SUITES:

@@ -193,6 +193,21 @@ def test_partial_and_empty_folders(tmp_path, capsys):
     assert r.returncode == 0 and "nothing to analyze" in r.stdout and not (tmp_path / "r2").exists(), r.stderr
 
 
+def test_reward_forgetting_from_each_tasks_done_file(tmp_path):
+    """The continual table also gives forgetting in returns, from the NN-task/done.json rows continual.py writes:
+    returns [[10, 0], [4, 8]] forget 10 - 4 = 6 and 8 - 8 = 0, mean 3."""
+    tasks = ["hammer-v3", "push-wall-v3"]
+    continual_run(tmp_path / "runs", "cw10", "ft", tasks, np.random.default_rng(0))
+    run = tmp_path / "runs" / "cw10" / "ft"
+    for i, row in enumerate([[10.0, 0.0], [4.0, 8.0]]):
+        (run / f"{i + 1:02d}-{tasks[i]}").mkdir(exist_ok=True)
+        ev = {"tasks": {t: {"return": r, "success_rate": 0.0} for t, r in zip(tasks, row)}}
+        (run / f"{i + 1:02d}-{tasks[i]}" / "done.json").write_text(json.dumps({"row": [0.0, 0.0], "eval": ev}))
+    analyze.main(["--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "out"), "--resamples", "50"])
+    rows = list(csv.DictReader(open(tmp_path / "out" / "continual.csv")))
+    assert float(rows[0]["reward forgetting"]) == pytest.approx(3.0)
+
+
 # ---- t-SNE on a tiny real model and real datasets ---------------------------------------------------------
 
 def test_tsne_writes_the_figure(tmp_path, capsys):
