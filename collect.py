@@ -1,7 +1,7 @@
 """Stage 1 of the L2M pipeline: environments, the dataset format, and the data collectors.
 
     python collect.py --suite mt40 --policy scripted --episodes 100 --out data
-    python collect.py --suite dmc10 --policy sac --steps 100000 --out data
+    python collect.py --suite dmc10 --policy sac --preset small --out data
     python collect.py --import PATH --out data
 
 Everything later reads what this file writes:

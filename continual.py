@@ -194,13 +194,13 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
         if not eval_pretrain or "pretrain_after" in done:
             print(f"{method}: complete in {out}, skipped", file=sys.stderr)
             return done
-    out.mkdir(parents=True, exist_ok=True)
     datasets = pretrain.load_datasets(tasks, data)
     net = pretrain.load_pretrained(pretrained)
     for t in tasks:
         finetune.check_task_fits(net, t)
     pre_tasks = pretrain.read_checkpoint(pretrained)["config"]["tasks"] if eval_pretrain else []
     pre_data = pretrain.load_datasets(pre_tasks, data) if pre_tasks else {}
+    out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be good
     results = {"method": method, "tasks": tasks, "config": dataclasses.asdict(cfg), "pretrained": pretrained}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))

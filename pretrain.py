@@ -127,7 +127,7 @@ def load_datasets(tasks: list[str], data: str, suite: str | None = None) -> dict
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
     if missing:
-        policy = {"metaworld": "--policy scripted", "dmcontrol": "--policy sac --steps 100000"}
+        policy = {"metaworld": "--policy scripted", "dmcontrol": "--policy sac"}
         groups = {s: [t for t in collect.SUITES[s] if t in missing] for s in (suite or "").lower().split("+") if s}
         groups = {f"--suite {s}": ts for s, ts in groups.items() if ts}
         for domain in policy:  # anything not covered by a suite: --tasks lists

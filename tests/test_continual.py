@@ -141,3 +141,10 @@ def test_identity_keys_and_pretrain_retention(base, tmp_path):
     stamp = before.stat().st_mtime_ns
     ft = continual.run("ft", SEQ, tiny_cfg(), str(ckpt), str(data), tmp_path / "ft", eval_pretrain=True)
     assert ft["pretrain_before"] == res["pretrain_before"] and before.stat().st_mtime_ns == stamp  # reused
+
+
+def test_missing_data_stops_before_writing_anything(base, tmp_path):
+    data, ckpt = base
+    with pytest.raises(continual.collect.UserError, match="no dataset for 1 of 2 tasks"):
+        continual.run("l2m", [SEQ[0], "walker-walk"], tiny_cfg(), str(ckpt), str(data), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
