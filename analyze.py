@@ -517,11 +517,12 @@ def report_continual(recs, out, resamples, written, notes):
         bars(axes[1], [x[0] for x in fitems], [x[2] for x in fitems], [x[4] for x in fitems], "forgetting")
         fig.suptitle(f"Continual fine-tuning on {suite.upper()}")
         save(fig, out, f"continual_{suite}", written)
-    kept = [r for r in recs if r["before"] and r["after"] and not r["variant"]]
+    kept = [r for r in recs if r["before"] and r["after"]]  # variants too: L2M's retention run has identity keys
     if not kept:
         notes.append("missing: pre-training retention: no pretrain_before/after (continual.py --eval-pretrain)")
         return
-    keys = [k for k in ("metaworld_success_rate", "dmcontrol_normalized_score") if any(k in r["before"] for r in kept)]
+    keys = [k for k in ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")
+            if any(k in r["before"] for r in kept)]
     fig, axes = plt.subplots(1, len(keys), figsize=(6 * len(keys), 4), squeeze=False)
     for ax, key in zip(axes[0], keys):  # Figure 'Performance on the pre-training tasks after fine-tuning'
         groups = grouped(kept, "suite", "label")
@@ -530,7 +531,8 @@ def report_continual(recs, out, resamples, written, notes):
         ax.bar(x - 0.2, [mean_of(rs, "before", key) for rs in groups.values()], 0.4, label="before")
         ax.bar(x + 0.2, [mean_of(rs, "after", key) for rs in groups.values()], 0.4, label="after")
         ax.set_xticks(x, names, rotation=45, ha="right", fontsize=8)
-        ax.set(ylabel=MEASURE[key.split("_")[0]], title=f"pre-training tasks ({'MT' if 'meta' in key else 'DMC'})")
+        domain = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "all"}[key.split("_")[0]]
+        ax.set(ylabel=MEASURE.get(key.split("_")[0], "mean reward"), title=f"pre-training tasks ({domain})")
         ax.legend(fontsize=7)
     save(fig, out, "pretrain_retention", written)
 
