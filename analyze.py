@@ -311,12 +311,12 @@ def save(fig, out: Path, name: str, written: list) -> None:
     written.append(out / f"{name}.png")
 
 
-def bars(ax, labels, stats, paper=None, xlabel=""):
+def bars(ax, labels, stats, paper=None, xlabel="", ours="ours (IQM, 95% CI)"):
     """Horizontal bars of IQMs with CI whiskers; the paper's value as a black diamond where it has one."""
     y = np.arange(len(labels))
     mid = np.array([s[0] for s in stats])
     err = np.array([[s[0] - s[1] for s in stats], [s[2] - s[0] for s in stats]])
-    ax.barh(y, mid, xerr=err, capsize=3, color="tab:blue", alpha=0.8, label="ours (IQM, 95% CI)")
+    ax.barh(y, mid, xerr=err, capsize=3, color="tab:blue", alpha=0.8, label=ours)
     if paper and any(p is not None for p in paper):
         py = [(i, p) for i, p in enumerate(paper) if p is not None]
         ax.scatter([p for _, p in py], [i for i, _ in py], marker="D", color="black", zorder=3, label="paper")
@@ -495,7 +495,8 @@ def report_continual(recs, out, resamples, written, notes):
                                                           "mean_return") for side in ("before", "after")]])
         task_rows += [[suite, label, r["seed"], t, r["final"][t], r["forgetting"][t]] for r in rs for t in r["tasks"]]
         if not rs[0]["variant"] and stat is not None:
-            figs[suite].append((label, stat, fstat, paper and paper[i], paper and paper[i + 2]))
+            figs[suite].append((label, stat, fstat, paper and paper[i], paper and paper[i + 2], rows[-1][6],
+                                paper and paper[i + 1], rows[-1][10]))
     write_table(out, "continual", ["suite", "method", "tasks", "seeds", "final score IQM [95% CI]", "paper",
                                    "mean reward", "paper reward", "forgetting IQM [95% CI]", "paper forgetting",
                                    "reward forgetting", "trainable fraction", "pre-training MT before", "after",
@@ -510,11 +511,14 @@ def report_continual(recs, out, resamples, written, notes):
                                                         for r in recs)]
         if absent:
             notes.append(f"missing: continual {suite}: no runs of {', '.join(absent)}")
-    for suite, items in figs.items():
-        fig, axes = plt.subplots(1, 2, figsize=(10, 0.35 * len(items) + 1.4))
+    for suite, items in figs.items():  # scores as the paper reports them, and the same in returns
+        fig, axes = plt.subplots(1, 4, figsize=(20, 0.35 * len(items) + 1.4))
         bars(axes[0], [x[0] for x in items], [x[1] for x in items], [x[3] for x in items], "final score")
         fitems = [x for x in items if x[2] is not None]
         bars(axes[1], [x[0] for x in fitems], [x[2] for x in fitems], [x[4] for x in fitems], "forgetting")
+        bars(axes[2], [x[0] for x in items], [(x[5],) * 3 for x in items], [x[6] for x in items], "mean reward at the end",
+             "ours (mean)")
+        bars(axes[3], [x[0] for x in items], [(x[7],) * 3 for x in items], None, "reward forgetting", "ours (mean)")
         fig.suptitle(f"Continual fine-tuning on {suite.upper()}")
         save(fig, out, f"continual_{suite}", written)
     kept = [r for r in recs if r["before"] and r["after"]]  # variants too: L2M's retention run has identity keys
