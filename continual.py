@@ -270,10 +270,7 @@ def main(argv=None):
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
     p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined with '+'")
     p.add_argument("--tasks", help="comma-separated tasks in the order to learn them")
-    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
-    p.add_argument("--preset", choices=list(PRESETS), default="small")
-    p.add_argument("--data", help="dataset root (default: data/<preset>)")
-    p.add_argument("--out", help="runs go to OUT/<suite>/<method>/ (default: runs/<preset>/continual)")
+    finetune.add_stage_flags(p, PRESETS, "continual")  # runs go to OUT/<suite>/<method>/
     p.add_argument("--eval-pretrain", action="store_true", help="also score the pre-training tasks before/after")
     pretrain.add_config_flags(p, ContinualConfig, types={"lr": float, "pool_size": int, "identity_steps": int},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")})
@@ -285,12 +282,7 @@ def main(argv=None):
         args.suite = "dmc6"
     tasks = collect.resolve_tasks(args.suite, args.tasks)
     cfg = ContinualConfig(**pretrain.config_values(args, ContinualConfig, PRESETS[args.preset]))
-    pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
-    data, out = args.data or f"data/{args.preset}", Path(args.out or f"runs/{args.preset}/continual")
-    if not Path(pretrained).exists():
-        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `bash reproduce.sh "
-                                f"{args.preset}` (or `python pretrain.py --preset {args.preset} --out "
-                                f"{Path(pretrained).parent}`)")
+    pretrained, data, out = finetune.stage_paths(args, "continual")
     name = args.suite or "tasks"
     for m in methods:
         folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")

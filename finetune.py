@@ -188,15 +188,30 @@ def count_params(method: str, cfg: FinetuneConfig, size: str) -> dict:
             "trainable_fraction": trainable / total}
 
 
+def add_stage_flags(p, presets: dict, stage: str) -> None:
+    """The flags finetune.py and continual.py share: the checkpoint to start from, preset, data and output."""
+    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
+    p.add_argument("--preset", choices=list(presets), default="small")
+    p.add_argument("--data", help="dataset root (default: data/<preset>)")
+    p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
+
+
+def stage_paths(args, stage: str) -> tuple[str, str, Path]:
+    """(pretrained, data, out) with the preset's defaults; one line naming the command if the checkpoint is missing."""
+    pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
+    if not Path(pretrained).exists():
+        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `bash reproduce.sh "
+                                f"{args.preset}` (or `python pretrain.py --preset {args.preset} --out "
+                                f"{Path(pretrained).parent}`)")
+    return pretrained, args.data or f"data/{args.preset}", Path(args.out or f"runs/{args.preset}/{stage}")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all'")
     p.add_argument("--task", help="a task, e.g. hammer-v3, or several comma-separated, fine-tuned one by one")
     p.add_argument("--suite", help="every task of a suite in turn (cw10, dmc6, or joined with '+')")
-    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
-    p.add_argument("--preset", choices=list(PRESETS), default="small")
-    p.add_argument("--data", help="dataset root (default: data/<preset>)")
-    p.add_argument("--out", help="runs go to OUT/<method>/<task>/ (default: runs/<preset>/finetune)")
+    add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
     p.add_argument("--resume", action="store_true", help="continue runs whose ckpt.pt exists")
     p.add_argument("--count-params", action="store_true", help="print trainable parameters as JSON and exit")
     pretrain.add_config_flags(p, FinetuneConfig, types={"lr": float})
@@ -211,19 +226,15 @@ def main(argv=None):
             print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))
         return
     tasks = collect.resolve_tasks(args.suite, args.task)
-    args.pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
-    args.data, args.out = args.data or f"data/{args.preset}", args.out or f"runs/{args.preset}/finetune"
-    if not Path(args.pretrained).exists():
-        raise collect.UserError(f"{args.pretrained}: no pre-trained checkpoint; make one with "
-                                f"`python pretrain.py --preset {args.preset} --out {Path(args.pretrained).parent}`")
+    pretrained, data, root = stage_paths(args, "finetune")
     for m in methods:
         groups = [tasks] if m in MULTI else [[t] for t in tasks]
         for group in groups:
-            out = Path(args.out) / m / (group[0] if len(group) == 1 else "+".join([args.suite or "tasks"]))
+            out = root / m / (group[0] if len(group) == 1 else args.suite or "tasks")
             if (out / "finetuned.pt").exists():
                 print(f"{m} {group[0] if len(group) == 1 else args.suite}: complete, skipped", file=sys.stderr)
                 continue
-            ev = run(m, group, cfg, args.pretrained, args.data, out, resume=args.resume or (out / "ckpt.pt").exists())
+            ev = run(m, group, cfg, pretrained, data, out, resume=args.resume or (out / "ckpt.pt").exists())
             print(f"{m} {','.join(group)}: {pretrain.summary(ev)}")
 
 
