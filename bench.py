@@ -12,6 +12,7 @@ evaluation as a fraction of raw simulator speed), `l2m` (an L2M training step an
 single-task LoRA).
 """
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -182,7 +183,59 @@ def bench_train(sizes=("small", "40M"), batch=32):
             out.append({"size": size, "n_layer": cfg.n_layer, "n_head": cfg.n_head, "n_embd": cfg.n_embd, "batch": B,
                         "dtype": dtype, "tokens_per_s": tokens_per_s,
                         "peak_fraction": tokens_per_s * train_flops_per_token(cfg) / peaks[dtype]})
-    return {"train": out, "matmul_peak_flops": peaks}
+    return {"train": out, "matmul_peak_flops": peaks, **bench_train_loop()}
+
+
+def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -> dict:
+    """Random-valued datasets in the real format (one per domain): what the training loop reads."""
+    rng, out = np.random.default_rng(0), {}
+    for task in tasks:
+        spec = collect.task_spec(task)
+        ends = np.arange(spec.max_steps, n + 1, spec.max_steps)
+        arrays = {"observations": rng.normal(size=(ends[-1], spec.obs_dim)).astype(np.float32),
+                  "actions": rng.uniform(-1, 1, (ends[-1], spec.act_dim)).astype(np.float32),
+                  "rewards": rng.uniform(0, 1, ends[-1]).astype(np.float32), "episode_ends": ends}
+        out[task] = collect.load_dataset(collect.write_dataset(root, task, arrays, {"collector": "random"}))
+    return out
+
+
+def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1, 2)):
+    """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward, clip,
+    optimizer, logging), at the `tiny` and `small` presets' shapes, on two tasks of two domains.
+    before: the loop as it was (eager, AdamW's per-tensor foreach); after: compiled forward + loss and
+    fused AdamW (pretrain.py's default). Both in the dtype training uses here (bf16 only where the CPU
+    has it natively), each timed over its last steps, compiling excluded, at 1 and 2 threads."""
+    import model as M
+    import pretrain
+    bf16 = pretrain.bf16_available(torch.device("cpu"))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        datasets = synthetic_datasets(Path(tmp) / "data")
+        for size, batch in shapes:
+            for n_threads in threads:
+                for variant in ("before", "after"):
+                    out = Path(tmp) / f"{size}-{variant}-{n_threads}"
+                    cfg = pretrain.TrainConfig(model_size=size, steps=steps, batch_size=batch, lr=1e-4,
+                                               warmup_steps=10, eval_episodes=0, log_every=steps // 3,
+                                               ckpt_every=10**9, threads=n_threads, out=str(out),
+                                               compile=variant == "after", bf16=bf16, suite=None)
+                    net = pretrain.build_model(cfg, datasets)
+                    opt = net.configure_optimizer(cfg.weight_decay, cfg.lr, fused=variant == "after")
+                    pretrain.train(net, datasets, cfg, optimizer=opt)
+                    last = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()][-1]
+                    rows.append({"size": size, "batch": batch, "threads": n_threads, "variant": variant,
+                                 "dtype": "bf16" if bf16 else "fp32", "steps_per_s": last["steps_per_s"],
+                                 "tokens_per_s": last["tokens_per_s"]})
+    torch.set_num_threads(1)
+    speedup = {f"{r['size']}_{r['threads']}t": a["steps_per_s"] / r["steps_per_s"]
+               for r, a in zip(rows[::2], rows[1::2])}
+    return {"loop": rows, "after_over_before": speedup}
+
+
+def used_dtype() -> str:
+    """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16), else fp32."""
+    import pretrain
+    return "bf16" if pretrain.bf16_available(torch.device("cpu")) else "fp32"
 
 
 def bench_decode(size="small", n_envs=50):
@@ -206,7 +259,8 @@ def bench_decode(size="small", n_envs=50):
     k = x["act_mask"].sum(1).float().mean().item()
     ctx = T * M.TOKENS_PER_STEP
     out["token_rows_ratio"] = k * ctx / (ctx - 7 + k - 1)  # full window per dim vs 38-token prefix + k-1 actions
-    out["eval_speedup"] = out["fp32_speedup"]  # same model, same inputs, same dtype
+    out["dtype_used"] = used_dtype()
+    out["speedup"] = out[f"{used_dtype()}_speedup"]  # the headline: the dtype evaluation uses on this CPU
     return out
 
 
@@ -233,7 +287,8 @@ def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "d
                           label="bench eval")
         out[f"{dtype}_eval_steps_per_s"] = steps / (time.perf_counter() - t0)
         out[f"{dtype}_eval_sim_fraction"] = out[f"{dtype}_eval_steps_per_s"] / sim
-    out["eval_sim_fraction"] = out["bf16_eval_sim_fraction"]  # pretrain.py's default on bf16 hardware
+    out["dtype_used"] = used_dtype()
+    out["eval_sim_fraction"] = out[f"{used_dtype()}_eval_sim_fraction"]  # the headline: the dtype in use
     return out
 
 
@@ -287,16 +342,89 @@ def bench_l2m(size="small", batch=128, n_envs=50):
             "l2m_decode_cost_vs_lora": rates["lora_decode_steps_per_s"] / rates["l2m_decode_steps_per_s"]}
 
 
+
+
+# The imitation check: scripted data -> a single-task MDDT -> closed-loop success. What `small` is built on.
+LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)  # collect.py's defaults
+LEARN_TRAIN = dict(model_size="tiny", steps=1000, batch_size=64, lr=1e-3, warmup_steps=100, threads=1,
+                   eval_episodes=0, log_every=100, ckpt_every=10**9)
+
+
+def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-open-v3", "door-open-v3",
+                       "push-v3", "hammer-v3", "peg-unplug-side-v3"), episodes=20, overrides=None, data_root=None):
+    """For each Meta-World task: collect scripted data (LEARN_DATA), train a single-task MDDT (LEARN_TRAIN
+    with `overrides`, any TrainConfig field or a LEARN_DATA key), then evaluate `episodes` episodes from
+    seeds the data never used. Reports success (last step, the authors'; any step), return, updates and
+    the CPU seconds of the whole task, data collection included."""
+    import model as M
+    import pretrain
+    overrides = dict(overrides or {})
+    data_cfg = {k: overrides.pop(k, v) for k, v in LEARN_DATA.items()}
+    rows = []
+    for task in tasks:
+        task = collect.canonical_task(task)
+        if collect.domain_of(task) != "metaworld":
+            raise collect.UserError(f"bench learn uses Meta-World's scripted experts; {task} is not Meta-World")
+        with tempfile.TemporaryDirectory() as tmp:
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            root = Path(data_root or tmp)
+            if not collect.is_complete(root, task):
+                arrays, info = collect.collect_scripted(task, data_cfg["episodes"], 0, data_cfg["noise_start"],
+                                                        data_cfg["noise_end"], data_cfg["noise_frac"])
+                info["success_rate"] = arrays.pop("success_rate")
+                collect.write_dataset(root, task, arrays, info)
+            spec = collect.task_spec(task)
+            datasets = {task: collect.load_dataset(root / spec.domain / spec.name)}
+            cfg = pretrain.TrainConfig(**{**LEARN_TRAIN, **overrides, "suite": None, "tasks": task,
+                                          "out": str(Path(tmp) / "run")})
+            net = pretrain.build_model(cfg, datasets)
+            pretrain.train(net, datasets, cfg)
+            ev = pretrain.evaluate(net, [task], datasets, episodes, pretrain.EVAL_SEED_OFFSET, label=task)["tasks"][task]
+            rows.append({"task": task, "success": ev["success_rate"], "success_any": ev["success_rate_any"],
+                         "return": ev["return"], "data_return_mean": datasets[task].meta["return_mean"],
+                         "updates": cfg.steps, "cpu_s": time.process_time() - cpu0,
+                         "wall_s": time.perf_counter() - wall0})
+            print(f"learn {task}: success {ev['success_rate']:.2f} (any step {ev['success_rate_any']:.2f}) "
+                  f"return {ev['return']:.0f} in {rows[-1]['cpu_s']:.0f} CPU s", file=sys.stderr)
+    return {"data": data_cfg, "train": {**LEARN_TRAIN, **overrides}, "episodes": episodes, "tasks": rows,
+            "mean_success": float(np.mean([r["success"] for r in rows]))}
+
+
+def parse_overrides(text: str) -> dict:
+    """'steps=500,lr=3e-4,state_norm=1' -> typed values (by TrainConfig's field types; data keys: numbers)."""
+    import pretrain
+    types = {f.name: type(f.default) for f in dataclasses.fields(pretrain.TrainConfig) if f.default is not None}
+    out = {}
+    for item in filter(None, text.split(",")):
+        k, _, v = item.partition("=")
+        kind = types.get(k.strip(), float if k.strip() in LEARN_DATA else None)
+        if kind is None or not v:
+            raise collect.UserError(f"--set {item!r}: expected key=value with a TrainConfig field or "
+                                    f"{', '.join(LEARN_DATA)}")
+        out[k.strip()] = v.strip().lower() in ("1", "true", "yes") if kind is bool else kind(v.strip())
+    if "episodes" in out:
+        out["episodes"] = int(out["episodes"])
+    return out
+
+
 SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "train": bench_train,
-            "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m}
+            "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m, "learn": bench_learn}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated sections of {', '.join(SECTIONS)}")
+    p.add_argument("--only", default=",".join(k for k in SECTIONS if k != "learn"),
+                   help=f"comma-separated sections of {', '.join(SECTIONS)} (default: all but learn, which trains)")
+    p.add_argument("--tasks", help="learn: comma-separated Meta-World tasks (default: the eight of its docstring)")
+    p.add_argument("--set", default="", help="learn: overrides, e.g. 'steps=500,lr=3e-4,state_norm=1'")
+    p.add_argument("--data", help="learn: reuse (or write) the scripted datasets here instead of a temp folder")
     args = p.parse_args()
     names = [s.strip() for s in args.only.split(",") if s.strip()]
+    learn = dict(overrides=parse_overrides(args.set), data_root=args.data)
+    if args.tasks:
+        learn["tasks"] = [t for t in args.tasks.split(",") if t.strip()]
+    SECTIONS["learn"] = lambda: bench_learn(**learn)
     bad = [s for s in names if s not in SECTIONS]
     if bad:
         raise collect.UserError(f"unknown section(s) {', '.join(bad)}; choose from {', '.join(SECTIONS)}")

@@ -301,7 +301,8 @@ class VecEnv:
     def reset(self) -> np.ndarray:
         n = len(self.envs)
         self.done = np.zeros(n, bool)
-        self.returns, self.success, self.lengths = np.zeros(n), np.zeros(n, bool), np.zeros(n, int)
+        self.returns, self.lengths = np.zeros(n), np.zeros(n, int)
+        self.success, self.success_any = np.zeros(n, bool), np.zeros(n, bool)
         self.obs = np.stack([e.reset()[0] for e in self.envs])
         return self.obs.copy()
 
@@ -312,7 +313,9 @@ class VecEnv:
             self.obs[i], rewards[i] = obs, r
             self.returns[i] += r
             self.lengths[i] += 1
-            self.success[i] |= info.get("success", False)   # success = any step with info["success"]
+            # success as the authors' code records it: the flag at the episode's last step; also any step
+            self.success[i] = info.get("success", False)
+            self.success_any[i] |= self.success[i]
             self.done[i] = term or trunc
         return self.obs.copy(), rewards, self.done.copy()
 
@@ -536,10 +539,11 @@ def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[
 
 
 def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0, noise_end: float = 0.0,
-                     progress=None) -> tuple[dict, dict]:
+                     noise_frac: float = 0.25, progress=None) -> tuple[dict, dict]:
     """Meta-World's scripted expert, epsilon-random: with probability eps a step takes a uniform random
-    action. eps falls linearly from `noise_start` (first episode) to `noise_end` (last), so the dataset
-    mixes random to expert behaviour like a SAC replay buffer does."""
+    action. eps falls linearly from `noise_start` (first episode) to `noise_end` over the first `noise_frac`
+    of the episodes and stays there, the shape of a SAC replay buffer (the paper's data): a short random
+    phase, then mostly competent behaviour. noise_frac 1 spreads the fall over the whole dataset."""
     spec = task_spec(task)
     if spec.domain != "metaworld":
         raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; use sac or random")
@@ -547,7 +551,9 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
     from metaworld.policies import ENV_POLICY_MAP
     warnings.filterwarnings("ignore", message="Constant.*may be too high")  # metaworld's experts warn
     expert, rng = ENV_POLICY_MAP[spec.name](), np.random.default_rng(seed)
-    eps = np.linspace(noise_start, noise_end, episodes) if episodes > 1 else np.array([noise_end])
+    fall = max(1, round(noise_frac * episodes))  # episodes over which eps falls
+    eps = np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [noise_start, noise_end]) \
+        if episodes > 1 else np.array([noise_end])
 
     def policy(obs, ep):
         if rng.random() < eps[ep]:
@@ -555,7 +561,8 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
         return expert.get_action(obs[: spec.obs_dim].astype(np.float64))
 
     data = rollout(task, episodes, seed, policy, progress)
-    return data, {"collector": "scripted", "noise_start": noise_start, "noise_end": noise_end}
+    return data, {"collector": "scripted", "noise_start": noise_start, "noise_end": noise_end,
+                  "noise_frac": noise_frac}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -1191,7 +1198,9 @@ def main(argv=None):
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="sac: torch.compile the update (~1 min once; about 2x faster after)")
     p.add_argument("--noise-start", type=float, default=1.0, help="scripted: random-action rate, first episode")
-    p.add_argument("--noise-end", type=float, default=0.0, help="scripted: random-action rate, last episode")
+    p.add_argument("--noise-end", type=float, default=0.0, help="scripted: random-action rate after the fall")
+    p.add_argument("--noise-frac", type=float, default=0.25,
+                   help="scripted: fraction of the episodes over which the rate falls (1: all of them)")
     p.add_argument("--out", default="data", help="dataset root: writes OUT/<domain>/<task>/")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--import", dest="import_path", help="convert the authors' released data at this path")
@@ -1232,7 +1241,7 @@ def main(argv=None):
                 data, info = collect_random(task, args.episodes, args.seed, prog)
             else:
                 data, info = collect_scripted(task, args.episodes, args.seed, args.noise_start,
-                                              args.noise_end, prog)
+                                              args.noise_end, args.noise_frac, prog)
         info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
         if "success_rate" in data:
             info["success_rate"] = data.pop("success_rate")

@@ -199,6 +199,9 @@ def add_stage_flags(p, presets: dict, stage: str) -> None:
 def stage_paths(args, stage: str) -> tuple[str, str, Path]:
     """(pretrained, data, out) with the preset's defaults; one line naming the command if the checkpoint is missing."""
     pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
+    shipped = pretrain.SHIPPED.get(args.preset)
+    if not args.pretrained and not Path(pretrained).exists() and shipped and shipped.exists():
+        pretrained = str(shipped)  # no pre-training of our own: the checkpoint that ships with the repository
     if not Path(pretrained).exists():
         raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `bash reproduce.sh "
                                 f"{args.preset}` (or `python pretrain.py --preset {args.preset} --out "

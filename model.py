@@ -47,6 +47,9 @@ class Config:
     max_timestep: int = 1000   # DMControl episodes are 1000 steps, Meta-World 200
     action_head: str = "ce"    # 'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)
     bias: bool = True
+    embed_ln: bool = True      # LayerNorm over the embedded tokens, as the authors' HF Decision Transformer
+    label_sigma: float = 0.0   # 'ce' targets: 0 = one bin (the paper's); > 0 = a Gaussian of that many bins
+    history_drop: float = 0.0  # training: chance that a past timestep's actions and reward are hidden (0: paper)
 
 
 # The paper's four sizes (appendix 'Pre-training', table of MDDT variants) and small ones for CPUs.
@@ -81,6 +84,29 @@ class Linear(nn.Linear):
         return super().forward(x) if m is None else m(self, x)
 
 
+def dropout_mask(shape, p, dtype, device):
+    """A dropout mask already scaled by 1 / (1 - p): 0 with probability p (to 1 / 65536), else 1 / (1 - p).
+    Four 16-bit draws per 64-bit random integer: ~3x cheaper on a CPU than torch's Bernoulli sampler,
+    which on a small model cost a third of every training step."""
+    n = math.prod(shape)
+    bits = torch.randint(-2 ** 62, 2 ** 62, ((n + 3) // 4,), dtype=torch.int64, device=device)
+    keep = bits.view(torch.int16)[:n].view(shape) >= round(-32768 + p * 65536)
+    return keep.to(dtype) * (1.0 / (1.0 - p))
+
+
+class Dropout(nn.Module):
+    """nn.Dropout with the mask of dropout_mask (same distribution, drawn from torch's RNG)."""
+
+    def __init__(self, p):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x):
+        if not self.training or self.p == 0:
+            return x
+        return x * dropout_mask(x.shape, self.p, x.dtype, x.device)
+
+
 class Attention(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -88,11 +114,12 @@ class Attention(nn.Module):
         # separate q/k/v (not one c_attn) so LoRA on query and value only wraps exactly those
         self.q, self.k, self.v, self.proj = Linear(d, d, b), Linear(d, d, b), Linear(d, d, b), Linear(d, d, b)
         self.n_head, self.dropout = cfg.n_head, cfg.dropout
-        self.resid_drop = nn.Dropout(cfg.dropout)
+        self.resid_drop = Dropout(cfg.dropout)
 
-    def forward(self, x, mod=None, past=None, last_only=False):
+    def forward(self, x, mod=None, past=None, last_only=False, hide=None):
         """past: (k, v) each (B, n_head, S, head_dim) seen by every query: a prefix or a KV cache.
-        last_only: the output of the last token alone (keys and values still of every token)."""
+        last_only: the output of the last token alone (keys and values still of every token).
+        hide: (B, L, L) bool, True where a query may not see a key (training only: history dropout)."""
         B, _, d = x.shape
         heads = lambda t: t.view(B, t.shape[1], self.n_head, d // self.n_head).transpose(1, 2)
         q = heads(self.q(x[:, -1:] if last_only else x, mod))
@@ -104,8 +131,19 @@ class Attention(nn.Module):
         # causal among the L new tokens, all S - L earlier keys visible (bottom-right aligned mask);
         # a single new token sees everything, and without earlier keys is_causal takes the fast path
         mask = None if L == 1 or S == L else torch.ones(L, S, dtype=torch.bool, device=x.device).tril(S - L)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=(S == L and L > 1),
-                                           dropout_p=self.dropout if self.training else 0.0)
+        if torch.is_grad_enabled():
+            # training: attention written out. On a CPU its backward is ~10x faster than SDPA's (the flash
+            # kernel's backward), and it takes the dropout on the probabilities with our fast mask
+            att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(q.shape[-1]))
+            causal = mask if mask is not None else torch.ones(L, S, dtype=torch.bool, device=x.device).tril(S - L)
+            if hide is not None:  # earlier keys (prefixes) are never hidden
+                causal = causal & ~F.pad(hide, (S - L, 0))[:, None]
+            att = F.softmax(att.masked_fill(~causal, -math.inf), dim=-1)
+            if self.training and self.dropout > 0:
+                att = att * dropout_mask(att.shape, self.dropout, att.dtype, att.device)
+            y = att @ v
+        else:  # acting: the fused kernel
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=(S == L and L > 1))
         y = y.transpose(1, 2).reshape(B, L, d)
         return self.resid_drop(self.proj(y, mod)), (k, v)
 
@@ -115,7 +153,7 @@ class MLP(nn.Module):
         super().__init__()
         self.fc = Linear(cfg.n_embd, 4 * cfg.n_embd, cfg.bias)
         self.proj = Linear(4 * cfg.n_embd, cfg.n_embd, cfg.bias)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = Dropout(cfg.dropout)
 
     def forward(self, x, mod=None):
         return self.drop(self.proj(F.gelu(self.fc(x, mod)), mod))
@@ -129,8 +167,8 @@ class Block(nn.Module):
         self.ln_1, self.attn = nn.LayerNorm(cfg.n_embd), Attention(cfg)
         self.ln_2, self.mlp = nn.LayerNorm(cfg.n_embd), MLP(cfg)
 
-    def forward(self, x, mod=None, past=None, last_only=False):
-        a, kv = self.attn(self.ln_1(x), mod, past, last_only)
+    def forward(self, x, mod=None, past=None, last_only=False, hide=None):
+        a, kv = self.attn(self.ln_1(x), mod, past, last_only, hide)
         x = (x[:, -1:] if last_only else x) + a
         return x + self.mlp(self.ln_2(x), mod), kv
 
@@ -156,7 +194,16 @@ class MDDT(nn.Module):
         self.dim_emb = nn.Embedding(cfg.act_dim, d)
         # 'we learn an embedding for each timestep and add this embedding to every embedded token'
         self.time_emb = nn.Embedding(cfg.max_timestep, d)
-        self.drop = nn.Dropout(cfg.dropout)  # no embedding LayerNorm: GPT-2 and DT have none
+        # the authors' model (HF's Decision Transformer) normalises the embedded tokens before the trunk
+        self.embed_ln = nn.LayerNorm(d) if cfg.embed_ln else nn.Identity()
+        self.drop = Dropout(cfg.dropout)
+        # Per-dim standardisation of the 204-dim state (identity unless the training stage sets it from the
+        # data: pretrain.py --state-norm). Object and goal positions differ by centimetres between episodes;
+        # a linear embedding initialised at std 0.02 barely sees that, so the model learns to copy its past
+        # actions instead of reading the state. Buffers: saved with the weights, so every later stage acts on
+        # the same scale.
+        self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
+        self.register_buffer("state_std", torch.ones(cfg.state_dim))
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layer))
         self.ln_f = nn.LayerNorm(d)
         for name, m in self.named_modules():
@@ -182,25 +229,35 @@ class MDDT(nn.Module):
             e = self.act_emb(actions.masked_fill(~act_mask, 0.0)[..., None])
         return e + self.dim_emb.weight[dims]
 
-    def embed(self, states, actions, rewards, rtg, timesteps, act_mask):
-        """-> (B, 9T, d) token embeddings, timestep embedding included; state tokens are [:, 0::9]
-        (the L2M query mean-pools them, section 2.2)."""
+    def embed(self, states, actions, rewards, rtg, timesteps, act_mask, time=True):
+        """-> (B, 9T, d) token embeddings after the embedding LayerNorm; state tokens are [:, 0::9]
+        (the L2M query mean-pools them, section 2.2). time=False leaves out the timestep embedding."""
         B, T, _ = states.shape
         a = self.embed_actions(actions, act_mask[:, None, :].expand(B, T, -1))  # (B, T, 6, d)
-        x = torch.cat([self.state_emb(states)[:, :, None], self.rtg_emb(rtg[..., None])[:, :, None],
+        s = self.state_emb((states - self.state_mean) / self.state_std)
+        x = torch.cat([s[:, :, None], self.rtg_emb(rtg[..., None])[:, :, None],
                        a, self.rew_emb(rewards[..., None])[:, :, None]], dim=2)
-        x = x + self.time_emb(timesteps)[:, :, None]
-        return x.reshape(B, T * TOKENS_PER_STEP, -1)
+        if time:
+            x = x + self.time_emb(timesteps)[:, :, None]
+        return self.embed_ln(x.reshape(B, T * TOKENS_PER_STEP, -1))
 
-    def trunk(self, x, mod=None, past=None, return_hidden=False, last_only=False):
+    @torch.no_grad()
+    def set_state_norm(self, mean, std):
+        """mean, std (204,): the data's per-dim statistics; dims that never vary (padding) keep scale 1."""
+        self.state_mean.copy_(torch.as_tensor(mean))
+        self.state_std.copy_(torch.where(torch.as_tensor(std) > 1e-6, torch.as_tensor(std), 1.0))
+
+    def trunk(self, x, mod=None, past=None, return_hidden=False, last_only=False, hide=None):
         """x (B, L, d) embedded tokens -> (ln_f output, per-layer (k, v), hidden states or None).
         past: per-layer (k, v) or None, visible to every token (prefixes or a KV cache).
         last_only: the output at the last token alone, (B, 1, d): its final block computes the queries,
-        attention output and MLP of that token only (every other token just gives keys and values)."""
+        attention output and MLP of that token only (every other token just gives keys and values).
+        hide: (B, L, L) keys each query may not see (history dropout), or None."""
         x = self.drop(x)
         hidden, kvs = [x] if return_hidden else None, []
         for i, block in enumerate(self.blocks):
-            x, kv = block(x, mod, past[i] if past is not None else None, last_only and i == len(self.blocks) - 1)
+            x, kv = block(x, mod, past[i] if past is not None else None, last_only and i == len(self.blocks) - 1,
+                          hide)
             kvs.append(kv)
             if return_hidden:
                 hidden.append(x)
@@ -230,20 +287,49 @@ class MDDT(nn.Module):
         P = 0 if prompt is None else prompt.shape[1]
         if P:
             x = torch.cat([prompt, x], 1)  # gets the embedding dropout: the appendix's prompt dropout 0.2
-        h, _, hidden = self.trunk(x, mod, prefix, return_hidden)
+        hide = None
+        if self.training and self.cfg.history_drop > 0:
+            hide = F.pad(self.history_mask(B, T, x.device), (P, 0, P, 0))
+        h, _, hidden = self.trunk(x, mod, prefix, return_hidden, hide=hide)
         # the token before a_j predicts a_j: positions 1 (RTG) .. 6 (a_5) of each timestep
         pred = self.predict(h[:, P:].view(B, T, TOKENS_PER_STEP, -1)[:, :, 1:1 + self.cfg.act_dim])
         return (pred, [z[:, P:] for z in hidden]) if return_hidden else pred
+
+    def history_mask(self, B, T, device):
+        """History dropout (not in the paper; --history-drop): each earlier timestep, with probability
+        history_drop, hides its action and reward tokens from every later timestep of the sequence, so a
+        small model cannot predict the next action by copying the last one and must read the state.
+        -> (B, 9T, 9T) bool, True = hidden. Its own timestep still sees them (a_j conditions on a_<j)."""
+        n = T * TOKENS_PER_STEP
+        step = torch.arange(n, device=device) // TOKENS_PER_STEP
+        slot = torch.arange(n, device=device) % TOKENS_PER_STEP
+        dropped = torch.rand(B, T, device=device) < self.cfg.history_drop           # (B, T)
+        key_hidden = dropped[:, step] & (slot >= 2)                                  # (B, n): a_1..a_6, r
+        later = step[:, None] > step[None, :]                                        # (n, n)
+        return key_hidden[:, None, :] & later
 
     def loss(self, pred, actions, act_mask):
         """Mean CE (or MSE) over the valid action dims of all timesteps; padded dims get no gradient."""
         mask = act_mask[:, None, :].expand_as(actions)
         if self.cfg.action_head == "mse":
             return F.mse_loss(pred[mask], actions[mask])
+        if self.cfg.label_sigma > 0:
+            return self._soft_label_loss(pred[mask], actions[mask])
         target = self.tokenizer.encode(actions).masked_fill(~mask, -100)  # -100: ignored by CE
         return F.cross_entropy(pred.flatten(0, 2), target.flatten(), ignore_index=-100)
 
-    def configure_optimizer(self, weight_decay=0.01, lr=1e-4, betas=(0.9, 0.999)):
+    def _soft_label_loss(self, logits, a):
+        """CE against a Gaussian of std label_sigma bins around the action, integrated over each bin
+        (HL-Gauss, Imani & White 2018): neighbouring bins share the target, so the head learns that bins are
+        ordered instead of 64 unrelated classes. logits (N, n_bins), a (N,) in [-1, 1]."""
+        tk, sigma = self.tokenizer, self.cfg.label_sigma * self.tokenizer.width
+        edges = tk.low + tk.width * torch.arange(tk.n_bins + 1, device=a.device, dtype=torch.float32)
+        cdf = torch.special.ndtr((edges - a.clamp(tk.low, tk.high)[:, None].float()) / sigma)
+        p = cdf[:, 1:] - cdf[:, :-1]
+        p = p / p.sum(1, keepdim=True)  # the mass beyond [-1, 1] goes to the bins inside
+        return -(p * F.log_softmax(logits.float(), -1)).sum(1).mean()
+
+    def configure_optimizer(self, weight_decay=0.01, lr=1e-4, betas=(0.9, 0.999), fused=True):
         """AdamW (appendix 'Pre-training'); decay only matmul weights, not biases, LayerNorms or
         embedding tables. Only trainable parameters, so fine-tuning can freeze the rest first."""
         emb = {id(m.weight) for m in self.modules() if isinstance(m, nn.Embedding)}
@@ -251,8 +337,8 @@ class MDDT(nn.Module):
         decay = [p for p in params if p.dim() >= 2 and id(p) not in emb]
         no_decay = [p for p in params if p.dim() < 2 or id(p) in emb]
         groups = [dict(params=decay, weight_decay=weight_decay), dict(params=no_decay, weight_decay=0.0)]
-        fused = bool(params) and all(p.is_cuda for p in params)  # one kernel for all params on GPU
-        return torch.optim.AdamW(groups, lr=lr, betas=betas, fused=fused or None)
+        # fused: one kernel for all parameters (CPU and GPU), not a few small ops per tensor
+        return torch.optim.AdamW(groups, lr=lr, betas=betas, fused=(fused and bool(params)) or None)
 
     # ---- acting ----------------------------------------------------------------------------------
     def _choose(self, out, greedy):
@@ -286,7 +372,7 @@ class MDDT(nn.Module):
             logits.append(self.predict(h[:, -1]))
             out[:, j] = self._choose(logits[-1], greedy)
             if j + 1 < k:  # feed a_j (PAD where the task lacks dim j, as in training) to predict a_{j+1}
-                e = self.embed_actions(out[:, j:j + 1], act_mask[:, j:j + 1], slice(j, j + 1)) + t_emb
+                e = self.embed_ln(self.embed_actions(out[:, j:j + 1], act_mask[:, j:j + 1], slice(j, j + 1)) + t_emb)
                 h, cache, _ = self.trunk(e, mod, cache)
         out = out.masked_fill(~act_mask, 0.0)
         return (out, torch.stack(logits, 1)) if return_logits else out
@@ -458,7 +544,7 @@ class Prompt(nn.Module):
         layers = {"input": 0, "first": 1, "every": cfg.n_layer}[self.where]
         shape = (n, length, cfg.n_embd) if not layers else (n, layers, 2, length, cfg.n_embd)  # 2: key, value
         self.p = nn.Parameter(torch.randn(shape) * 0.02)
-        self.drop = nn.Dropout(dropout if layers else 0.0)
+        self.drop = Dropout(dropout if layers else 0.0)
 
     def tokens(self, idx):
         """idx (B, k) prompt indices -> forward kwargs with the k prompts concatenated (k * length tokens)."""
@@ -522,8 +608,7 @@ class KeyPool(nn.Module):
         if self.layer == 0:
             # the embedding layer without the timestep embedding (the authors' code keeps it): route by which
             # task the states show, not by how far into the episode they are
-            x = model.embed(**batch).view(B, T, TOKENS_PER_STEP, -1)
-            x = x - model.time_emb(batch["timesteps"])[:, :, None]
+            x = model.embed(**batch, time=False).view(B, T, TOKENS_PER_STEP, -1)
         else:  # one extra pass of the frozen model, unmodulated and without dropout
             was_training = model.training
             x = model.eval()(**batch, return_hidden=True)[1][self.layer].view(B, T, TOKENS_PER_STEP, -1)

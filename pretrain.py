@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -52,6 +53,13 @@ class TrainConfig:
     model_size: str = _f("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M for everything after")
     action_head: str = _f("ce", "'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)")
     dropout: float = _f(0.2, "dropout in the trunk and on the embeddings")
+    embed_ln: bool = _f(True, "LayerNorm over the embedded tokens (the authors' HF Decision Transformer)")
+    label_sigma: float = _f(0.0, "spread each action's CE target as a Gaussian of this many bins (0: one "
+                                 "bin, the paper's; not in the paper: the head learns bin order)")
+    history_drop: float = _f(0.0, "training: each past timestep hides its action and reward tokens from "
+                                  "later ones with this chance (0: the paper; not in the paper: stops copying)")
+    state_norm: bool = _f(False, "standardise each state dim by the training data's mean and std (not in "
+                                 "the paper: small models learn to read the state much faster)")
     context: int = _f(5, "timesteps per sequence (9 tokens each: 45 tokens)")
     steps: int = _f(1_000_000, "optimizer updates")
     batch_size: int = _f(1024, "sequences per update, over all processes and accumulation steps")
@@ -65,6 +73,8 @@ class TrainConfig:
     beta2: float = _f(0.999, "AdamW beta2")
     grad_clip: float = _f(0.25, "clip the global gradient norm to this")
     bf16: bool = _f(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with AMX/AVX512-BF16)")
+    compile: bool = _f(False, "torch.compile the forward and loss (bench.py --only train measures it: on a "
+                              "CPU it does not pay); fine-tuning hooks always run eager")
     eval_every: int = _f(50_000, "evaluate online every N updates (0: only at the end)")
     eval_episodes: int = _f(10, "episodes per task and evaluation (0: no evaluation)")
     log_every: int = _f(100, "write the mean loss to metrics.jsonl every N updates")
@@ -90,7 +100,7 @@ PRESETS = {
 
 # Fields a resumed run may change without changing what it computes (everything else must match).
 OPERATIONAL = {"suite", "tasks", "data", "out", "eval_every", "eval_episodes", "log_every", "ckpt_every",
-               "grad_accum", "bf16", "threads"}
+               "grad_accum", "bf16", "threads", "compile"}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from seeds the data collectors did not use
 
 
@@ -101,13 +111,26 @@ class Stopped(collect.UserError):
 # ----------------------------------------------------------------------------------------------------
 # Data: even task sampling, one global batch per update
 
+def batch_counts(datasets: list, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+    """Windows per task for one batch, as the authors' sampler draws them: the batch split evenly over the
+    domains (half Meta-World, half DMControl), each domain's share evenly over its tasks; remainders go
+    to randomly chosen domains, then tasks."""
+    def split(total, n):  # total into n near-equal parts, the extra ones at random places
+        parts = np.full(n, total // n)
+        parts[rng.choice(n, total % n, replace=False)] += 1
+        return parts
+    domains = sorted({d.spec.domain for d in datasets})
+    counts = np.zeros(len(datasets), np.int64)
+    for dom, share in zip(domains, split(batch_size, len(domains))):
+        members = [i for i, d in enumerate(datasets) if d.spec.domain == dom]
+        counts[members] = split(int(share), len(members))
+    return counts
+
+
 def sample_batch(datasets: list, batch_size: int, context: int, rng: np.random.Generator) -> dict:
-    """A global batch of `batch_size` windows with the tasks sampled evenly (appendix 'Pre-training'):
-    every task gets batch_size // n windows and the remainder goes to randomly chosen tasks. Each task's
-    windows come from `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
-    n = len(datasets)
-    counts = np.full(n, batch_size // n)
-    counts[rng.choice(n, batch_size % n, replace=False)] += 1
+    """A global batch of `batch_size` windows, `batch_counts` per task. Each task's windows come from
+    `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
+    counts = batch_counts(datasets, batch_size, rng)
     parts = [d.sample(int(c), context, rng) for d, c in zip(datasets, counts) if c > 0]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
@@ -199,11 +222,13 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
 
     per_task = {}
     returns, success = vec.returns.reshape(len(tasks), episodes), vec.success.reshape(len(tasks), episodes)
+    success_any = vec.success_any.reshape(len(tasks), episodes)
     for i, task in enumerate(tasks):
         r = {"return": float(returns[i].mean()), "return_std": float(returns[i].std()), "episodes": episodes,
              "target_return": target(task)}
         if collect.domain_of(task) == "metaworld":
-            r["success_rate"] = float(success[i].mean())
+            r["success_rate"] = float(success[i].mean())   # the flag at the last step (the authors')
+            r["success_rate_any"] = float(success_any[i].mean())
         else:  # data-normalized (appendix 'Environments'): the dataset's own mean where we collected it
             meta = targets[task].meta if isinstance(targets[task], collect.Dataset) else None
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -215,6 +240,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}  # the paper's 'Mean Reward'
     if mw:
         agg["metaworld_success_rate"] = float(np.mean(mw))
+        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in per_task.values()
+                                                           if "success_rate_any" in r]))
     if dmc:
         agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
     return {"aggregate": agg, "tasks": per_task}
@@ -372,6 +399,14 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
     eval_targets = eval_targets or datasets
     params = [p for g in optimizer.param_groups for p in g["params"]]
 
+    def action_loss(mb, kw):  # -> (loss, pred): the MDDT's action cross-entropy on one micro-batch
+        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
+            pred = model(**mb, **kw)
+        return raw.loss(pred.float(), mb["actions"], mb["act_mask"]), pred
+    # compile the plain MDDT step (pre-training, full fine-tuning); the methods' hooks change per batch
+    if cfg.compile and forward_kwargs is None:
+        action_loss = torch.compile(action_loss, dynamic=False)
+
     def log(record):
         if rank == 0:
             with open(metrics_path, "a") as f:
@@ -412,9 +447,7 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
                 kw = forward_kwargs(mb) if callable(forward_kwargs) else (forward_kwargs or {})
                 sync = a == cfg.grad_accum - 1 or world == 1
                 with (nullcontext() if sync else model.no_sync()):
-                    with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
-                        pred = model(**mb, **kw)
-                    loss = raw.loss(pred.float(), mb["actions"], mb["act_mask"])
+                    loss, pred = action_loss(mb, kw)
                     # this micro-batch's share of the global mean; DDP averages over ranks, hence * world
                     w = float(part["act_dim"].sum()) * cfg.context / n_valid
                     total = loss * w * world
@@ -471,12 +504,53 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
     return run_eval()
 
 
+def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dim mean and std of the unified state over `datasets`, each task weighted equally (as batches
+    sample them); dims a task lacks count as its zeros, as the model sees them."""
+    mean, sq = np.zeros(collect.STATE_DIM), np.zeros(collect.STATE_DIM)
+    for d in datasets:
+        x = np.asarray(d.observations[:: max(1, len(d) // 100_000)], np.float64)  # a strided sample suffices
+        mean[d.spec.index] += x.mean(0) / len(datasets)
+        sq[d.spec.index] += (x ** 2).mean(0) / len(datasets)
+    return mean.astype(np.float32), np.sqrt(np.maximum(sq - mean ** 2, 0)).astype(np.float32)
+
+
+def build_model(cfg: TrainConfig, datasets: dict) -> M.MDDT:
+    """A fresh MDDT of cfg's size, seeded by cfg.seed (the same initial weights on every rank); with
+    cfg.state_norm its state scale comes from the training data."""
+    torch.manual_seed(cfg.seed)
+    net = M.MDDT(M.config_for(cfg.model_size, dropout=cfg.dropout, context=cfg.context,
+                              action_head=cfg.action_head, embed_ln=cfg.embed_ln, label_sigma=cfg.label_sigma,
+                              history_drop=cfg.history_drop))
+    if cfg.state_norm:
+        net.set_state_norm(*state_stats(list(datasets.values())))
+    return net
+
+
 def load_pretrained(path, device="cpu") -> M.MDDT:
-    """The model of a pre-training checkpoint, rebuilt from the config stored in it (for later stages)."""
+    """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of `export_weights`),
+    rebuilt from the config stored in it, in fp32 (for later stages)."""
     ckpt = read_checkpoint(path, device)
     model = M.MDDT(M.Config(**ckpt["config"]["model"]))
-    model.load_state_dict(ckpt["model"])
+    model.load_state_dict({k: v.float() for k, v in ckpt["model"].items()})
     return model.to(device)
+
+
+# The small pre-trained MDDT ships in the repository (weights only, bf16): the base of the small studies.
+SHIPPED = {"small": Path(__file__).resolve().parent / "results/small/pretrain/model.pt"}
+
+
+def export_weights(ckpt_path, out_path) -> str:
+    """ckpt.pt -> weights in bf16 and the config, without optimizer or RNG state (a few MB); -> its sha256."""
+    ckpt = read_checkpoint(ckpt_path)
+    keep = ("state_mean", "state_std")  # the state scale stays fp32: bf16's 3 digits would shift positions
+    small = {"model": {k: v.bfloat16() if v.is_floating_point() and not k.endswith(keep) else v
+                       for k, v in ckpt["model"].items()},
+             "config": ckpt["config"], "step": ckpt["step"]}
+    tmp = Path(out_path).with_name(f".{Path(out_path).name}.tmp")
+    torch.save(small, tmp)
+    os.replace(tmp, out_path)
+    return hashlib.sha256(Path(out_path).read_bytes()).hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -519,9 +593,7 @@ def main(argv=None):
     cfg, args = parse_config(argv)
     tasks = collect.resolve_tasks(cfg.suite, cfg.tasks)
     datasets = load_datasets(tasks, cfg.data, cfg.suite)
-    torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
-    net = M.MDDT(M.config_for(cfg.model_size, dropout=cfg.dropout, context=cfg.context,
-                              action_head=cfg.action_head))
+    net = build_model(cfg, datasets)
     rank = int(os.environ.get("RANK", 0))
     if rank == 0:
         print(f"pretrain: {M.n_params(net) / 1e6:.2f}M parameters, {len(tasks)} tasks, "

@@ -86,6 +86,33 @@ def test_episode_lengths_and_vecenv():
     assert obs.shape == (3, collect.STATE_DIM) and obs.dtype == np.float32
 
 
+def test_success_is_the_flag_at_the_last_step():
+    """The authors' success: info['success'] at the episode's last step; success_any: at any step.
+    Two reach episodes: the expert throughout, and the expert for 100 steps, then the hand driven away."""
+    from metaworld.policies import ENV_POLICY_MAP
+    vec = collect.VecEnv(["reach-v3", "reach-v3"], seed=3)
+    obs, expert, t = vec.reset(), ENV_POLICY_MAP["reach-v3"](), 0
+    while not vec.done.all():
+        a = np.zeros((2, collect.MAX_ACT_DIM))
+        for i in range(2):
+            a[i, :4] = expert.get_action(obs[i, :39].astype(np.float64))
+        if t >= 100:
+            a[1, :4] = [0, 0, 1, 0]  # straight up, away from the goal
+        obs, _, _ = vec.step(a)
+        t += 1
+    assert list(vec.success_any) == [True, True] and list(vec.success) == [True, False]
+
+
+def test_scripted_schedule_falls_over_the_first_fraction():
+    """noise_frac 0.25 of 8 episodes: episode 0 is random, episode 1 onwards the expert's alone, so from
+    there the data equals a noise-free collection's (the same object and goal positions)."""
+    noisy, info = collect.collect_scripted("reach-v3", episodes=8, seed=0, noise_frac=0.25)
+    clean, _ = collect.collect_scripted("reach-v3", episodes=8, seed=0, noise_start=0.0)
+    a, b = noisy["actions"].reshape(8, 200, 4), clean["actions"].reshape(8, 200, 4)
+    assert info["noise_frac"] == 0.25 and not np.allclose(a[0], b[0])
+    np.testing.assert_array_equal(a[1:], b[1:])
+
+
 def test_scripted_experts_solve_their_tasks():
     for task in ("push-v3", "window-close-v3"):
         data, _ = collect.collect_scripted(task, episodes=3, seed=0, noise_start=0, noise_end=0)

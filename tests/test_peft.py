@@ -216,7 +216,7 @@ def test_key_loss_trains_only_keys():
 def test_query_options():
     model = tiny()
     b = batch(model.cfg)
-    states = model.state_emb(b["states"])
+    states = model.embed_ln(model.state_emb(b["states"]))  # embedded states after the embedding LayerNorm
     q = ModulationPool(model.cfg, size=2).query(model, b)
     torch.testing.assert_close(q, states.mean(1), atol=1e-6, rtol=1e-6)  # the paper's: mean embedded state
     q = ModulationPool(model.cfg, size=2, history=1).query(model, b)

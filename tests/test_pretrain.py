@@ -74,11 +74,48 @@ def test_config_layers_and_even_batches(data):
 
     ds = pretrain.load_datasets(TASKS.split(","), data)
     b = pretrain.sample_batch(list(ds.values()), 64, 5, np.random.default_rng(0))
-    counts = np.unique(b["act_dim"], return_counts=True)[1]   # Meta-World 4 dims (2 tasks), point_mass 2
-    assert sorted(counts) in ([21, 43], [22, 42]), counts      # 64 = 21 + 21 + 22 in some order
+    dims, counts = np.unique(b["act_dim"], return_counts=True)  # Meta-World 4 dims (2 tasks), point_mass 2
+    assert dict(zip(dims, counts)) == {2: 32, 4: 32}              # half of the batch from each domain
     t = pretrain.to_tensors(b, "cpu")
     assert t["states"].shape == (64, 5, 204) and t["act_mask"].shape == (64, 6)
     assert (t["act_mask"].sum(1) == torch.from_numpy(b["act_dim"])).all()
+
+
+def test_batch_counts_half_per_domain_even_within():
+    """The authors' sampler: half of every batch from each domain, tasks even within a domain."""
+    from types import SimpleNamespace as NS
+    fake = [NS(spec=collect.task_spec(t)) for t in ("reach", "push", "hammer", "walker-walk")]
+    rng = np.random.default_rng(0)
+    for batch in (64, 65, 7):
+        for _ in range(20):
+            c = pretrain.batch_counts(fake, batch, rng)
+            assert c.sum() == batch and abs(c[:3].sum() - c[3]) <= 1          # domains: half each (+-1)
+            assert c[:3].max() - c[:3].min() <= 1                              # tasks: even within
+    assert list(pretrain.batch_counts(fake[:3], 9, rng)) == [3, 3, 3]           # one domain: even over tasks
+
+
+def test_compiled_step_equals_eager():
+    """--compile changes how the step runs, not what it computes: loss and gradients within 1e-5 (fp32)."""
+    import model as M
+    torch.manual_seed(0)
+    net = M.MDDT(M.config_for("tiny", dropout=0.0))
+    g = torch.Generator().manual_seed(1)
+    mb = {"states": torch.randn(8, 5, 204, generator=g), "actions": torch.rand(8, 5, 6, generator=g) * 2 - 1,
+          "rewards": torch.rand(8, 5, generator=g), "rtg": torch.rand(8, 5, generator=g),
+          "timesteps": torch.arange(5).repeat(8, 1), "act_mask": torch.arange(6) < torch.tensor([4, 6] * 4)[:, None]}
+
+    def step(mb):
+        return net.loss(net(**mb), mb["actions"], mb["act_mask"])
+    results = []
+    for fn in (step, torch.compile(step, dynamic=False)):
+        net.zero_grad()
+        loss = fn(mb)
+        loss.backward()
+        results.append((loss.detach(), [p.grad.clone() for p in net.parameters()]))
+    (l0, g0), (l1, g1) = results
+    torch.testing.assert_close(l1, l0, rtol=0, atol=1e-5)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
 
 
 def test_tiny_preset_end_to_end(data, tmp_path):
