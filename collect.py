@@ -1000,9 +1000,10 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
 # 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide ~160/s).
 SAC_PRESETS = {
     "paper": {"metaworld": dict(hidden=256, steps=2_000_000), "dmcontrol": dict(hidden=1024, steps=1_000_000)},
-    # ~4 min per DMControl task on one core: weak experts (the data spans random to half-trained), enough
-    # for a small pre-training to learn from; 100K steps (~23 min) gives 860 on cartpole-swingup
-    "small": {"metaworld": dict(hidden=256, steps=100_000), "dmcontrol": dict(hidden=256, steps=25_000)},
+    # ~8 min per DMControl task on one core (~100 updates/s): the data spans random to a half-trained
+    # expert, clearly above random on most tasks (25K steps was not: walker-run's data mean 29, random 23);
+    # 100K steps (~23 min) gives 860 on cartpole-swingup
+    "small": {"metaworld": dict(hidden=256, steps=100_000), "dmcontrol": dict(hidden=256, steps=50_000)},
 }
 
 
@@ -1191,7 +1192,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=100, help="episodes per task (scripted, random)")
     p.add_argument("--steps", type=int, default=None, help="environment steps per task (sac; default: --preset's)")
     p.add_argument("--preset", choices=list(SAC_PRESETS), default="small",
-                   help="sac: 'paper' (256/1024-wide networks, 2M/1M steps) or 'small' (256 wide; 25K steps on DMControl)")
+                   help="sac: 'paper' (256/1024-wide networks, 2M/1M steps) or 'small' (256 wide; 50K steps on DMControl)")
     p.add_argument("--eval-every", type=int, default=10_000, help="sac: evaluate the agent every N steps")
     p.add_argument("--eval-episodes", type=int, default=10, help="sac: episodes per evaluation")
     p.add_argument("--ckpt-every", type=int, default=10_000, help="sac: save the run's state every N steps")

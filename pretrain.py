@@ -87,12 +87,13 @@ PRESETS = {
     # seconds on a laptop CPU: for tests and CI; learns little
     # (one thread: ops this small gain nothing from two, and on a busy machine OpenMP threads spin)
     "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30, eval_every=0,
-                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1),
-    # under an hour for MT40+DMC10 on a shared 2-core CPU: one thread, bf16, ~1.3 updates/s (fp32: 0.7;
-    # two spinning threads on a busy machine: 0.25), plus two evaluations of ~2.5 min. A higher lr than
-    # the paper's: a 3.5M-parameter model and 0.35% of the paper's updates
-    "small": dict(model_size="small", steps=3500, batch_size=128, lr=3e-4, warmup_steps=350, eval_every=1750,
-                  eval_episodes=3, log_every=20, ckpt_every=500, threads=1),
+                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1, state_norm=True, history_drop=0.5),
+    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a small model
+    # learn far more per CPU-second (bench.py --only learn; README 'Learning per CPU-second'): standardised
+    # states, history dropout 0.5, no dropout; and a 10x higher lr for a 0.4M-parameter model
+    "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000, dropout=0.0,
+                  state_norm=True, history_drop=0.5, eval_every=12_000, eval_episodes=10, log_every=100,
+                  ckpt_every=1000, threads=1),
     # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
     "paper": dict(model_size="40M", steps=1_000_000, batch_size=1024, lr=1e-4, warmup_steps=4000,
                   eval_every=50_000, eval_episodes=10),
@@ -584,6 +585,9 @@ def parse_config(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     add_config_flags(p, TrainConfig, choices={"model_size": list(M.SIZES), "action_head": ["ce", "mse"]})
     args = p.parse_args(argv)
     values = config_values(args, TrainConfig, PRESETS.get(args.preset, {}))
+    if args.preset:  # --preset P: data in data/P, the run in runs/P/pretrain (as finetune.py and continual.py)
+        values.setdefault("data", f"data/{args.preset}")
+        values.setdefault("out", f"runs/{args.preset}/pretrain")
     if args.tasks and args.suite is None:  # --tasks replaces the default suite
         values["suite"] = None
     return TrainConfig(**values), args
