@@ -359,14 +359,16 @@ def report_pretrain(runs, out, resamples, written, notes):
         agg_rows.append([run["name"], run["cfg"]["train"]["model_size"], *cells,
                          float(np.mean([r["return"] for r in tasks.values()])), PAPER_PRETRAIN["mean_return"],
                          run["eval"].get("step")])
-        task_rows += [[run["name"], t, collect.domain_of(t), nan(task_score(r)), r["return"]] for t, r in tasks.items()]
+        task_rows += [[run["name"], t, collect.domain_of(t), nan(task_score(r)), nan(r.get("success_rate_any")),
+                       r["return"]] for t, r in tasks.items()]
     if agg_rows:
         write_table(out, "pretrain", ["run", "model", "MT tasks", "success rate IQM [95% CI]", "paper (40M, MT40)",
                                       "DMC tasks", "normalized score IQM [95% CI]", "paper (40M, DMC10)",
                                       "mean reward", "paper (40M)", "step"], agg_rows,
                     "Pre-training: the MDDT on its own tasks (section 3.1). " + ci_note(resamples), written)
-        write_table(out, "pretrain_per_task", ["run", "task", "domain", "score", "return"], task_rows,
-                    "Pre-training, per task: success rate (Meta-World) or normalized score (DMControl).", written)
+        write_table(out, "pretrain_per_task", ["run", "task", "domain", "score", "success at any step", "return"],
+                    task_rows, "Pre-training, per task: success rate at the last step (Meta-World) or normalized "
+                    "score (DMControl).", written)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for run in runs:
         loss = [(r["step"], r["loss"]) for r in run["metrics"] if "loss" in r]

@@ -1,4 +1,4 @@
-"""Throughput figures, each reported as a ratio measured in this one run (DESIGN section 11).
+"""Throughput figures, each reported as a ratio measured in this one run, and the imitation check.
 
     python bench.py            # a readable report
     python bench.py --json     # the same figures as one JSON object
@@ -9,7 +9,12 @@ Sections: `env` (our environment code and scripted collection vs raw simulator s
 paper's network widths), `train` (MDDT training tokens/s and the fraction of this machine's matmul peak),
 `decode` (batched KV-cached acting vs one environment at a time without a cache), `eval` (end-to-end
 evaluation as a fraction of raw simulator speed), `l2m` (an L2M training step and L2M decoding relative to
-single-task LoRA).
+single-task LoRA). `learn` (not in the default set: it trains) collects scripted data for Meta-World
+tasks, trains a single-task MDDT with the small preset's recipe and reports closed-loop success:
+
+    python bench.py --only learn --tasks reach-v3,push-v3 [--set steps=3000,history_drop=0] [--json]
+
+Speed figures headline the dtype that training and evaluation use on this CPU (bf16 only where native).
 """
 import argparse
 import dataclasses
@@ -346,8 +351,9 @@ def bench_l2m(size="small", batch=128, n_envs=50):
 
 # The imitation check: scripted data -> a single-task MDDT -> closed-loop success. What `small` is built on.
 LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)  # collect.py's defaults
-LEARN_TRAIN = dict(model_size="tiny", steps=1000, batch_size=64, lr=1e-3, warmup_steps=100, threads=1,
-                   eval_episodes=0, log_every=100, ckpt_every=10**9)
+# the recipe of the small preset (standardised states, history dropout 0.5, no dropout) on the tiny model
+LEARN_TRAIN = dict(model_size="tiny", steps=6000, batch_size=64, lr=1e-3, warmup_steps=500, dropout=0.0,
+                   state_norm=True, history_drop=0.5, threads=1, eval_episodes=0, log_every=500, ckpt_every=10**9)
 
 
 def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-open-v3", "door-open-v3",

@@ -48,7 +48,6 @@ class Config:
     action_head: str = "ce"    # 'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)
     bias: bool = True
     embed_ln: bool = True      # LayerNorm over the embedded tokens, as the authors' HF Decision Transformer
-    label_sigma: float = 0.0   # 'ce' targets: 0 = one bin (the paper's); > 0 = a Gaussian of that many bins
     history_drop: float = 0.0  # training: chance that a past timestep's actions and reward are hidden (0: paper)
 
 
@@ -313,21 +312,8 @@ class MDDT(nn.Module):
         mask = act_mask[:, None, :].expand_as(actions)
         if self.cfg.action_head == "mse":
             return F.mse_loss(pred[mask], actions[mask])
-        if self.cfg.label_sigma > 0:
-            return self._soft_label_loss(pred[mask], actions[mask])
         target = self.tokenizer.encode(actions).masked_fill(~mask, -100)  # -100: ignored by CE
         return F.cross_entropy(pred.flatten(0, 2), target.flatten(), ignore_index=-100)
-
-    def _soft_label_loss(self, logits, a):
-        """CE against a Gaussian of std label_sigma bins around the action, integrated over each bin
-        (HL-Gauss, Imani & White 2018): neighbouring bins share the target, so the head learns that bins are
-        ordered instead of 64 unrelated classes. logits (N, n_bins), a (N,) in [-1, 1]."""
-        tk, sigma = self.tokenizer, self.cfg.label_sigma * self.tokenizer.width
-        edges = tk.low + tk.width * torch.arange(tk.n_bins + 1, device=a.device, dtype=torch.float32)
-        cdf = torch.special.ndtr((edges - a.clamp(tk.low, tk.high)[:, None].float()) / sigma)
-        p = cdf[:, 1:] - cdf[:, :-1]
-        p = p / p.sum(1, keepdim=True)  # the mass beyond [-1, 1] goes to the bins inside
-        return -(p * F.log_softmax(logits.float(), -1)).sum(1).mean()
 
     def configure_optimizer(self, weight_decay=0.01, lr=1e-4, betas=(0.9, 0.999), fused=True):
         """AdamW (appendix 'Pre-training'); decay only matmul weights, not biases, LayerNorms or
@@ -372,7 +358,8 @@ class MDDT(nn.Module):
             logits.append(self.predict(h[:, -1]))
             out[:, j] = self._choose(logits[-1], greedy)
             if j + 1 < k:  # feed a_j (PAD where the task lacks dim j, as in training) to predict a_{j+1}
-                e = self.embed_ln(self.embed_actions(out[:, j:j + 1], act_mask[:, j:j + 1], slice(j, j + 1)) + t_emb)
+                e = self.embed_actions(out[:, j:j + 1], act_mask[:, j:j + 1], slice(j, j + 1))
+                e = self.embed_ln(e + t_emb)
                 h, cache, _ = self.trunk(e, mod, cache)
         out = out.masked_fill(~act_mask, 0.0)
         return (out, torch.stack(logits, 1)) if return_logits else out

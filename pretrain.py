@@ -54,8 +54,6 @@ class TrainConfig:
     action_head: str = _f("ce", "'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)")
     dropout: float = _f(0.2, "dropout in the trunk and on the embeddings")
     embed_ln: bool = _f(True, "LayerNorm over the embedded tokens (the authors' HF Decision Transformer)")
-    label_sigma: float = _f(0.0, "spread each action's CE target as a Gaussian of this many bins (0: one "
-                                 "bin, the paper's; not in the paper: the head learns bin order)")
     history_drop: float = _f(0.0, "training: each past timestep hides its action and reward tokens from "
                                   "later ones with this chance (0: the paper; not in the paper: stops copying)")
     state_norm: bool = _f(False, "standardise each state dim by the training data's mean and std (not in "
@@ -521,7 +519,7 @@ def build_model(cfg: TrainConfig, datasets: dict) -> M.MDDT:
     cfg.state_norm its state scale comes from the training data."""
     torch.manual_seed(cfg.seed)
     net = M.MDDT(M.config_for(cfg.model_size, dropout=cfg.dropout, context=cfg.context,
-                              action_head=cfg.action_head, embed_ln=cfg.embed_ln, label_sigma=cfg.label_sigma,
+                              action_head=cfg.action_head, embed_ln=cfg.embed_ln,
                               history_drop=cfg.history_drop))
     if cfg.state_norm:
         net.set_state_norm(*state_stats(list(datasets.values())))

@@ -65,9 +65,10 @@ def test_frozen_stay_bitwise_trainable_change(base, tmp_path, method):
         assert any(not torch.equal(after[k], torch.zeros_like(after[k])) for k in trained)
     expected = {"ft": lambda k: True, "ft-head": lambda k: k.startswith("head."),
                 "ft-last+head": lambda k: k.startswith(("head.", "ln_f.", f"blocks.{net.cfg.n_layer - 1}."))}
+    buffers = {k for k, _ in net.named_buffers()}  # e.g. the state scale: data statistics, never trained
     if method in expected:
-        assert trained == {k for k in before if expected[method](k)}
-    t, total = ev["trainable_params"], sum(v.numel() for v in after.values())
+        assert trained == {k for k in before if expected[method](k) and k not in buffers}
+    t, total = ev["trainable_params"], sum(v.numel() for k, v in after.items() if k not in buffers)
     assert t == sum(after[k].numel() for k in trained) and ev["trainable_fraction"] == pytest.approx(t / total)
 
 
@@ -138,3 +139,25 @@ def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     assert max(moved.values()) > 0  # every weight trains
     if method == "ft-mt-scratch":  # fresh weights: far from the pre-trained ones, not a few updates away
         assert moved["blocks.0.attn.q.weight"] > 0.05
+
+
+def test_shipped_weights_are_the_default_base(base, tmp_path, monkeypatch):
+    """export_weights: bf16 weights + config, a fraction of ckpt.pt, loading as the same model up to bf16
+    rounding (the state scale exactly); with no runs/<preset>/pretrain/ckpt.pt, finetune/continual start
+    from the shipped file."""
+    _, ckpt = base
+    shipped = tmp_path / "model.pt"
+    digest = pretrain.export_weights(ckpt, shipped)
+    assert len(digest) == 64 and shipped.stat().st_size < ckpt.stat().st_size / 2
+    a, b = pretrain.load_pretrained(ckpt).state_dict(), pretrain.load_pretrained(shipped).state_dict()
+    for k in a:
+        assert b[k].dtype == a[k].dtype
+        tol = 0 if k in ("state_mean", "state_std") else 1e-2 * float(a[k].abs().max()) + 1e-6
+        torch.testing.assert_close(b[k], a[k], rtol=0, atol=tol)
+    monkeypatch.setitem(pretrain.SHIPPED, "small", shipped)
+    args = finetune.argparse.Namespace(pretrained=None, preset="small", data=None, out=str(tmp_path / "runs"))
+    monkeypatch.chdir(tmp_path)  # no runs/small/pretrain/ckpt.pt here
+    assert finetune.stage_paths(args, "finetune")[0] == str(shipped)
+    args.preset = "tiny"  # nothing ships for tiny: the one-line message that names the command
+    with pytest.raises(collect.UserError, match="no pre-trained checkpoint"):
+        finetune.stage_paths(args, "finetune")

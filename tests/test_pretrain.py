@@ -182,7 +182,7 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
 
 def test_two_processes_match_one(data, tmp_path):
     """torchrun with 2 gloo processes x 2 accumulation steps = 1 process, the same global batch."""
-    args = [*FAST, "--steps", "6", "--dropout", "0", "--no-bf16", "--data", data]
+    args = [*FAST, "--steps", "6", "--dropout", "0", "--history-drop", "0", "--no-bf16", "--data", data]
     one = cli(*args, "--out", tmp_path / "one")
     assert one.returncode == 0, one.stderr
     two = cli(*args, "--out", tmp_path / "two", "--grad-accum", "2", "--eval-episodes", "1",
@@ -201,7 +201,7 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
     before = sha(out / "ckpt.pt")
 
     r = cli(*FAST, "--steps", "3", "--data", data, "--out", out, "--resume", "--model-size", "small")
-    assert_one_line_error(r, "from another config", "n_layer")
+    assert_one_line_error(r, "from another config", "n_embd")
     r = cli(*FAST, "--steps", "3", "--data", data, "--out", out)   # no --resume: never overwrite a run
     assert_one_line_error(r, "--resume")
     assert sha(out / "ckpt.pt") == before
