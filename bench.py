@@ -166,7 +166,7 @@ def train_flops_per_token(cfg):
     return 6 * n_matmul + 12 * L * T * d
 
 
-def bench_train(sizes=("small", "40M"), batch=32):
+def bench_train(sizes=("small", "40M"), batch=32, loop=None):
     """Training tokens/s of the MDDT at each size in fp32 and under bf16 autocast, and the matmul FLOP/s
     that means (train_flops_per_token) as a fraction of this machine's measured peak in the same dtype."""
     import model as M
@@ -188,7 +188,7 @@ def bench_train(sizes=("small", "40M"), batch=32):
             out.append({"size": size, "n_layer": cfg.n_layer, "n_head": cfg.n_head, "n_embd": cfg.n_embd, "batch": B,
                         "dtype": dtype, "tokens_per_s": tokens_per_s,
                         "peak_fraction": tokens_per_s * train_flops_per_token(cfg) / peaks[dtype]})
-    return {"train": out, "matmul_peak_flops": peaks, **bench_train_loop()}
+    return {"train": out, "matmul_peak_flops": peaks, **bench_train_loop(**(loop or {}))}
 
 
 def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -> dict:
@@ -206,35 +206,35 @@ def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -
 
 def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1, 2)):
     """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward, clip,
-    optimizer, logging), at the `tiny` and `small` presets' shapes, on two tasks of two domains.
-    before: the loop as it was (eager, AdamW's per-tensor foreach); after: compiled forward + loss and
-    fused AdamW (pretrain.py's default). Both in the dtype training uses here (bf16 only where the CPU
-    has it natively), each timed over its last steps, compiling excluded, at 1 and 2 threads."""
-    import model as M
+    optimizer, logging), at the `tiny` and `small` presets' shapes and dropout, on two tasks of two
+    domains, in the dtype training uses here. Variants: the default (eager, fused AdamW), AdamW's
+    per-tensor foreach instead, and --compile; at 1 and 2 threads. Each is timed over its last steps
+    (compiling excluded)."""
     import pretrain
     bf16 = pretrain.bf16_available(torch.device("cpu"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         datasets = synthetic_datasets(Path(tmp) / "data")
         for size, batch in shapes:
+            preset = pretrain.PRESETS[size]
             for n_threads in threads:
-                for variant in ("before", "after"):
+                for variant in ("default", "foreach", "compiled"):
                     out = Path(tmp) / f"{size}-{variant}-{n_threads}"
                     cfg = pretrain.TrainConfig(model_size=size, steps=steps, batch_size=batch, lr=1e-4,
                                                warmup_steps=10, eval_episodes=0, log_every=steps // 3,
-                                               ckpt_every=10**9, threads=n_threads, out=str(out),
-                                               compile=variant == "after", bf16=bf16, suite=None)
+                                               ckpt_every=10**9, threads=n_threads, out=str(out), bf16=bf16,
+                                               compile=variant == "compiled", suite=None,
+                                               dropout=preset.get("dropout", 0.2),
+                                               history_drop=preset.get("history_drop", 0.0))
                     net = pretrain.build_model(cfg, datasets)
-                    opt = net.configure_optimizer(cfg.weight_decay, cfg.lr, fused=variant == "after")
+                    opt = net.configure_optimizer(cfg.weight_decay, cfg.lr, fused=variant != "foreach")
                     pretrain.train(net, datasets, cfg, optimizer=opt)
                     last = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()][-1]
                     rows.append({"size": size, "batch": batch, "threads": n_threads, "variant": variant,
-                                 "dtype": "bf16" if bf16 else "fp32", "steps_per_s": last["steps_per_s"],
+                                 "dtype": used_dtype(), "steps_per_s": last["steps_per_s"],
                                  "tokens_per_s": last["tokens_per_s"]})
     torch.set_num_threads(1)
-    speedup = {f"{r['size']}_{r['threads']}t": a["steps_per_s"] / r["steps_per_s"]
-               for r, a in zip(rows[::2], rows[1::2])}
-    return {"loop": rows, "after_over_before": speedup}
+    return {"loop": rows}
 
 
 def used_dtype() -> str:
