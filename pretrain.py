@@ -3,7 +3,7 @@
 The MDDT (paper section 2.3) learns from the offline datasets of many tasks at once, with the settings of
 appendix 'Pre-training'; evaluation rolls out every task in its real environment.
 
-    python pretrain.py --suite mt40+dmc10 --preset small --data data --out runs/pretrain/small
+    python pretrain.py --suite mt40+dmc10 --preset small       # data/small -> runs/small/pretrain
     python pretrain.py --suite mt40 --out runs/pretrain/mt40             # cross-domain ablation's base model
     python pretrain.py --suite mt40 --action-head mse --out runs/pretrain/mt40-mse   # single-domain DT
     torchrun --standalone --nproc_per_node 4 pretrain.py --suite mt40+dmc10 --out runs/pretrain/paper
@@ -88,7 +88,7 @@ PRESETS = {
                  eval_episodes=1, log_every=10, ckpt_every=100, threads=1, state_norm=True, history_drop=0.5),
     # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a small model
     # learn far more per CPU-second (bench.py --only learn; README 'Learning per CPU-second'): standardised
-    # states, history dropout 0.5, no dropout; and a 10x higher lr for a 0.4M-parameter model
+    # states, history dropout 0.5, no dropout; and a 10x higher lr for a 0.57M-parameter model
     "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000, dropout=0.0,
                   state_norm=True, history_drop=0.5, eval_every=12_000, eval_episodes=10, log_every=100,
                   ckpt_every=1000, threads=1),
