@@ -362,7 +362,6 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
     with `overrides`, any TrainConfig field or a LEARN_DATA key), then evaluate `episodes` episodes from
     seeds the data never used. Reports success (last step, the authors'; any step), return, updates and
     the CPU seconds of the whole task, data collection included."""
-    import model as M
     import pretrain
     overrides = dict(overrides or {})
     data_cfg = {k: overrides.pop(k, v) for k, v in LEARN_DATA.items()}

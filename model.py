@@ -134,7 +134,7 @@ class Attention(nn.Module):
             # training: attention written out. On a CPU its backward is ~10x faster than SDPA's (the flash
             # kernel's backward), and it takes the dropout on the probabilities with our fast mask
             att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(q.shape[-1]))
-            causal = mask if mask is not None else torch.ones(L, S, dtype=torch.bool, device=x.device).tril(S - L)
+            causal = torch.ones(L, S, dtype=torch.bool, device=x.device).tril(S - L)
             if hide is not None:  # earlier keys (prefixes) are never hidden
                 causal = causal & ~F.pad(hide, (S - L, 0))[:, None]
             att = F.softmax(att.masked_fill(~causal, -math.inf), dim=-1)

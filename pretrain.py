@@ -504,13 +504,17 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
 
 
 def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dim mean and std of the unified state over `datasets`, each task weighted equally (as batches
-    sample them); dims a task lacks count as its zeros, as the model sees them."""
+    """Per-dim mean and std of the unified state, each task weighted by its expected share of a batch
+    (`batch_counts`: half per domain, even over a domain's tasks); dims a task lacks count as its zeros,
+    as the model sees them."""
+    n_dom = len({d.spec.domain for d in datasets})
+    per_dom = {dom: sum(d.spec.domain == dom for d in datasets) for dom in {d.spec.domain for d in datasets}}
     mean, sq = np.zeros(collect.STATE_DIM), np.zeros(collect.STATE_DIM)
     for d in datasets:
+        w = 1.0 / (n_dom * per_dom[d.spec.domain])
         x = np.asarray(d.observations[:: max(1, len(d) // 100_000)], np.float64)  # a strided sample suffices
-        mean[d.spec.index] += x.mean(0) / len(datasets)
-        sq[d.spec.index] += (x ** 2).mean(0) / len(datasets)
+        mean[d.spec.index] += w * x.mean(0)
+        sq[d.spec.index] += w * (x ** 2).mean(0)
     return mean.astype(np.float32), np.sqrt(np.maximum(sq - mean ** 2, 0)).astype(np.float32)
 
 

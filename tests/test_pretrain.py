@@ -94,6 +94,23 @@ def test_batch_counts_half_per_domain_even_within():
     assert list(pretrain.batch_counts(fake[:3], 9, rng)) == [3, 3, 3]           # one domain: even over tasks
 
 
+def test_state_stats_weight_tasks_as_batches_do():
+    """Two Meta-World tasks and one DMControl task: the domains weigh 1/2 each, as in batch_counts."""
+    class Fake:
+        def __init__(self, task, value):
+            self.spec = collect.task_spec(task)
+            self.observations = np.full((10, self.spec.obs_dim), value, np.float32)
+
+        def __len__(self):
+            return 10
+    mean, std = pretrain.state_stats([Fake("reach", 1.0), Fake("push", 3.0), Fake("walker-walk", 5.0)])
+    assert mean[0] == pytest.approx(0.25 * 1 + 0.25 * 3 + 0.5 * 5)  # dim 0: all three tasks
+    assert mean[100] == 0 and std[100] == 0                            # no task has dim 100
+    dmc = collect.task_spec("walker-walk").index
+    only_dmc = dmc[dmc >= 39][0]                                        # a walker dim Meta-World lacks
+    assert mean[only_dmc] == pytest.approx(2.5) and std[only_dmc] == pytest.approx(2.5)
+
+
 def test_compiled_step_equals_eager():
     """--compile changes how the step runs, not what it computes: loss and gradients within 1e-5 (fp32)."""
     import model as M
