@@ -361,10 +361,63 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def atomic_write(path, write) -> None:
+    """Write a file so that a kill mid-write leaves the old file (or none), never a torn one:
+    `write(tmp)` writes a temporary file beside `path`, which is then renamed over it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json(path, obj) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
+
+
+def read_json(path) -> dict:
+    """A JSON file of a run or dataset; a torn or invalid one is one UserError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file was "
+                        "edited: remove that run folder and run it again")
+
+
+def read_checkpoint(path, device="cpu") -> dict:
+    """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such checkpoint")
+    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
+        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or foreign "
+                        "file; make it again with the stage that wrote it")
+
+
+def task_score(result: dict) -> float | None:
+    """The paper's per-task measure of one evaluated task: success rate on Meta-World, normalized score
+    on DMControl (None where undefined: the data's mean return equals random's)."""
+    return result["success_rate"] if "success_rate" in result else result.get("normalized_score")
+
+
 def episode_stats(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
     """Per-episode returns from the flat reward array (one vectorized pass)."""
     csum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
     return csum[episode_ends] - csum[np.concatenate([[0], episode_ends[:-1]])]
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` still runs (its temporary dataset folder may still be written)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # alive, owned by another user
+        pass
+    return True
 
 
 def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
@@ -1224,8 +1277,9 @@ def main(argv=None):
         bad = [t for t in tasks if domain_of(t) != "metaworld"]
         if bad:
             raise UserError(f"--policy scripted has experts for Meta-World only, not {', '.join(bad)}")
-    for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs: never complete, safe to remove
-        shutil.rmtree(d, ignore_errors=True)
+    for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs; another live collector's are kept
+        if not pid_alive(int(d.name.rsplit("-", 1)[1])):
+            shutil.rmtree(d, ignore_errors=True)
     for i, task in enumerate(tasks):
         if is_complete(out, task):
             print(f"[{i + 1}/{len(tasks)}] {task}: complete, skipped", file=sys.stderr)

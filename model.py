@@ -380,6 +380,13 @@ class MDDT(nn.Module):
         return (out, torch.stack(logits, 1)) if return_logits else out
 
 
+def from_checkpoint(ckpt: dict) -> MDDT:
+    """The MDDT of a checkpoint dict (pretrain.py's ckpt.pt or its bf16 export), in fp32."""
+    model = MDDT(Config(**ckpt["config"]["model"]))
+    model.load_state_dict({k: v.float() for k, v in ckpt["model"].items()})
+    return model
+
+
 def n_params(model_or_cfg):
     """Parameter count of a model, or of a Config without allocating it (built on the meta device)."""
     if isinstance(model_or_cfg, Config):

@@ -285,12 +285,6 @@ def distributed() -> tuple[int, int, torch.device]:
     return (dist.get_rank() if world > 1 else 0), world, device
 
 
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
-
-
 def _rng_state(device) -> tuple:
     return (torch.get_rng_state(), torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
 
@@ -308,16 +302,7 @@ def save_checkpoint(path: Path, model, optimizer, step, data_rng, cfg, tasks, ra
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng, "python": random.getstate()},
             "config": {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(model.cfg), "tasks": tasks}}
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
-
-
-def read_checkpoint(path, device="cpu") -> dict:
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
-        raise collect.UserError(f"{path}: unreadable checkpoint ({type(e).__name__}); delete it to start over")
+    collect.atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
 def check_compatible(ckpt: dict, cfg: TrainConfig, model, tasks: list[str], path) -> None:
@@ -373,7 +358,7 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
     if ckpt_path.exists():
         if not resume:
             raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, or a new --out")
-        ckpt = read_checkpoint(ckpt_path, device)
+        ckpt = collect.read_checkpoint(ckpt_path, device)
         check_compatible(ckpt, cfg, raw, tasks, ckpt_path)
         raw.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
@@ -390,7 +375,7 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
         # keep only what the checkpoint has seen: a killed run may have logged steps past its checkpoint
         old = metrics_path.read_text().splitlines() if metrics_path.exists() else []
         metrics_path.write_text("".join(l + "\n" for l in old if l.strip() and json.loads(l)["step"] <= step))
-        _write_json(out / "config.json", {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
+        collect.write_json(out / "config.json", {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
                                           "tasks": tasks, "world_size": world, "bf16": bf16})
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, [device] if device.type == "cuda" else None)
@@ -418,7 +403,7 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
                           bf16, act_kwargs, label=f"eval @ {step}")
             ev["step"] = step
             log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
-            _write_json(out / "eval.json", ev)
+            collect.write_json(out / "eval.json", ev)
             print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
         return ev
 
@@ -531,12 +516,12 @@ def build_model(cfg: TrainConfig, datasets: dict) -> M.MDDT:
 
 
 def load_pretrained(path, device="cpu") -> M.MDDT:
-    """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of `export_weights`),
-    rebuilt from the config stored in it, in fp32 (for later stages)."""
-    ckpt = read_checkpoint(path, device)
-    model = M.MDDT(M.Config(**ckpt["config"]["model"]))
-    model.load_state_dict({k: v.float() for k, v in ckpt["model"].items()})
-    return model.to(device)
+    """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of `export_weights`)."""
+    ckpt = collect.read_checkpoint(path, device)
+    if "config" not in ckpt or "model" not in ckpt.get("config", {}):
+        raise collect.UserError(f"{path}: not a pre-training checkpoint (made by pretrain.py): pass "
+                                "runs/<preset>/pretrain/ckpt.pt or its export")
+    return M.from_checkpoint(ckpt).to(device)
 
 
 # The small pre-trained MDDT ships in the repository (weights only, bf16): the base of the small studies.
@@ -545,14 +530,12 @@ SHIPPED = {"small": Path(__file__).resolve().parent / "results/small/pretrain/mo
 
 def export_weights(ckpt_path, out_path) -> str:
     """ckpt.pt -> weights in bf16 and the config, without optimizer or RNG state (a few MB); -> its sha256."""
-    ckpt = read_checkpoint(ckpt_path)
+    ckpt = collect.read_checkpoint(ckpt_path)
     keep = ("state_mean", "state_std")  # the state scale stays fp32: bf16's 3 digits would shift positions
     small = {"model": {k: v.bfloat16() if v.is_floating_point() and not k.endswith(keep) else v
                        for k, v in ckpt["model"].items()},
              "config": ckpt["config"], "step": ckpt["step"]}
-    tmp = Path(out_path).with_name(f".{Path(out_path).name}.tmp")
-    torch.save(small, tmp)
-    os.replace(tmp, out_path)
+    collect.atomic_write(out_path, lambda tmp: torch.save(small, tmp))
     return hashlib.sha256(Path(out_path).read_bytes()).hexdigest()
 
 
