@@ -4,20 +4,24 @@
     python bench.py --json     # the same figures as one JSON object
     python bench.py --only data,sac
 
-Sections: `env` (our environment code and scripted collection vs raw simulator stepping), `data`
-(sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC updates/s at the
-paper's network widths), `train` (MDDT training tokens/s and the fraction of this machine's matmul peak),
-`decode` (batched KV-cached acting vs one environment at a time without a cache), `eval` (end-to-end
-evaluation as a fraction of raw simulator speed), `l2m` (an L2M training step and L2M decoding relative to
-single-task LoRA). `learn` (not in the default set: it trains) collects scripted data for Meta-World
-tasks, trains a single-task MDDT with the small preset's recipe and reports closed-loop success:
+Sections: `env` (our environment code and scripted collection vs raw simulator stepping),
+`data` (sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC
+updates/s at the paper's network widths), `train` (MDDT training tokens/s and the fraction of this
+machine's matmul peak), `decode` (batched KV-cached acting vs one environment at a time without a
+cache), `eval` (end-to-end evaluation as a fraction of raw simulator speed), `l2m` (an L2M training
+step and L2M decoding relative to single-task LoRA). Not in the default set: `sac_adam`
+(collect.py's Adam against torch's inside the compiled SAC update; it compiles 8 updates) and
+`learn` (it trains), which collects scripted data for Meta-World tasks, trains a single-task MDDT
+with the small preset's recipe and reports closed-loop success:
 
-    python bench.py --only learn --tasks reach-v3,push-v3 [--set steps=3000,history_drop=0] [--json]
+    python bench.py --only learn --tasks reach-v3,push-v3 [--set steps=3000,history_drop=0]
 
-Speed figures headline the dtype that training and evaluation use on this CPU (bf16 only where native).
+Speed figures headline the dtype that training and evaluation use on this CPU (bf16 only where
+native).
 """
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -106,15 +110,23 @@ def bench_data(n=10_000_000, batch=1024, context=5):
                 "sample_ms": 1000 / per_s, "windows_per_s": per_s * batch}
 
 
-def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool = False, bf16: bool = True,
-              threads: int = 1, obs_dim: int = 39, act_dim: int = 4, warmup: int = 10) -> float:
-    """SAC updates per second on random data (Meta-World sizes); compile and warm-up not timed."""
-    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16, threads=threads)
-    agent = collect.SAC(obs_dim, act_dim, cfg, seed=0)
+def sac_batches(batch: int, obs_dim: int = 39, act_dim: int = 4, n: int = 4) -> list:
+    """n random batches of SAC's inputs (Meta-World sizes)."""
     g = torch.Generator().manual_seed(0)
-    batches = [(torch.randn(batch, obs_dim, generator=g), torch.rand(batch, act_dim, generator=g) * 2 - 1,
-                torch.randn(batch, generator=g), torch.randn(batch, obs_dim, generator=g),
-                (torch.rand(batch, generator=g) < 0.01).float()) for _ in range(4)]
+    return [(torch.randn(batch, obs_dim, generator=g),
+             torch.rand(batch, act_dim, generator=g) * 2 - 1, torch.randn(batch, generator=g),
+             torch.randn(batch, obs_dim, generator=g),
+             (torch.rand(batch, generator=g) < 0.01).float()) for _ in range(n)]
+
+
+def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool = False,
+                      bf16: bool = True, threads: int = 1, obs_dim: int = 39, act_dim: int = 4,
+                      warmup: int = 10) -> float:
+    """SAC updates per second on random data (Meta-World sizes); compile and warm-up not timed."""
+    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16,
+                            threads=threads)
+    agent = collect.SAC(obs_dim, act_dim, cfg, seed=0)
+    batches = sac_batches(batch, obs_dim, act_dim)
     for i in range(warmup):
         out = agent.update(*batches[i % 4])
     out["critic_loss"].item()
@@ -126,16 +138,99 @@ def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool
 
 
 def bench_sac():
-    """SAC updates/s at batch 256 for the paper's Meta-World (256 wide) and DMControl (1024 wide) networks:
-    a plain eager fp32 update vs compiled, and compiled with bf16 hidden layers (collect.py's default)."""
+    """SAC updates/s at batch 256 for the paper's Meta-World (256 wide) and DMControl (1024 wide)
+    networks: a plain eager fp32 update vs compiled, and compiled with bf16 hidden layers
+    (collect.py's default)."""
     out = {}
+    variants = (("eager_fp32", dict(compile=False, bf16=False)),
+                ("compiled_fp32", dict(compile=True, bf16=False)),
+                ("compiled_bf16", dict(compile=True, bf16=True)))
     for hidden in (256, 1024):
         n = 200 if hidden == 256 else 40
-        for name, kw in (("eager_fp32", dict(compile=False, bf16=False)), ("compiled_fp32", dict(compile=True, bf16=False)),
-                         ("compiled_bf16", dict(compile=True, bf16=True))):
+        for name, kw in variants:
             out[f"{hidden}_{name}_updates_per_s"] = sac_updates_per_s(hidden, n=n, **kw)
-        out[f"{hidden}_speedup_compiled_bf16_vs_eager_fp32"] = (out[f"{hidden}_compiled_bf16_updates_per_s"]
-                                                               / out[f"{hidden}_eager_fp32_updates_per_s"])
+        rate = {name: out[f"{hidden}_{name}_updates_per_s"] for name, _ in variants}
+        out[f"{hidden}_speedup_compiled_bf16_vs_eager_fp32"] = (
+            rate["compiled_bf16"] / rate["eager_fp32"])
+    return out
+
+
+class FunctionalAdam:
+    """collect.Adam's interface on torch.optim.adam.adam, the function torch.optim.Adam.step runs
+    (foreach ops; capturable: its step counts stay tensors, which is what lets inductor trace it).
+    Called directly, it stays inside the update's single graph: Adam.step itself cannot."""
+
+    def __init__(self, params: list, lr: float):
+        self.params, self.lr = params, lr
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+        self.steps = [torch.tensor(0.0) for _ in params]
+
+    def step(self, grads: list) -> None:
+        from torch.optim.adam import adam
+        adam(self.params, [g.float() for g in grads], self.m, self.v, [], self.steps, foreach=True,
+             capturable=True, amsgrad=False, beta1=0.9, beta2=0.999, lr=self.lr, weight_decay=0.0,
+             eps=1e-8, maximize=False)
+
+
+class OptimAdam:
+    """collect.Adam's interface on torch.optim.Adam itself. Its step() always breaks the compiled
+    graph (a torch._dynamo.graph_break() in its no_grad wrapper), and fused=True's kernel is never
+    traced (torch.compiler.disable), so the update compiles as several graphs around it."""
+
+    def __init__(self, params: list, lr: float, **kw):
+        self.params, self.opt = params, torch.optim.Adam(params, lr, **kw)
+
+    def step(self, grads: list) -> None:
+        for p, g in zip(self.params, grads):
+            p.grad = g.float()
+        self.opt.step()
+
+
+SAC_ADAMS = {  # name -> (make an optimizer from (params, lr), or None: collect.Adam; one graph?)
+    "ours": (None, True),
+    "torch_foreach": (FunctionalAdam, True),
+    # (capturable: dynamo cannot trace the foreach step with its step counts as Python floats)
+    "torch_optim_foreach": (lambda p, lr: OptimAdam(p, lr, foreach=True, capturable=True), False),
+    "torch_optim_fused": (lambda p, lr: OptimAdam(p, lr, fused=True), False),
+}
+
+
+def sac_adam_agent(hidden: int, adam: str, batch: int = 256) -> collect.SAC:
+    """collect.py's default update (compiled, bf16 hidden layers, one thread) with this Adam."""
+    make, fullgraph = SAC_ADAMS[adam]
+    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=False, threads=1)
+    agent = collect.SAC(39, 4, cfg, seed=0)
+    if make is not None:
+        agent.critic_opt = make(list(agent.critic.values()), cfg.lr)
+        agent.actor_opt = make([*agent.actor.values(), agent.log_alpha], cfg.lr)
+    agent._step = torch.compile(agent._update, fullgraph=fullgraph, dynamic=False)
+    return agent
+
+
+def bench_sac_adam(widths=(256, 1024), batch=256, min_time=1.0):
+    """collect.py's hand-written Adam (collect.Adam, `_foreach` ops) against torch's, each inside
+    the compiled SAC update at Meta-World's (256) and DMControl's paper (1024) width: SAC updates/s,
+    interleaved rounds (best of 3, compiling not timed), and each torch variant's rate over ours."""
+    out = {"batch": batch}
+    batches = sac_batches(batch)
+    for hidden in widths:
+        # each agent compiles SAC._update anew: stay under dynamo's recompile limit (8 per code
+        # object), past which it would silently run the update eagerly
+        torch._dynamo.reset()
+        agents = {name: sac_adam_agent(hidden, name, batch) for name in SAC_ADAMS}
+
+        def run(agent):
+            for b in batches:
+                agent.update(*b)
+        rates = best_of({name: functools.partial(run, a) for name, a in agents.items()},
+                        min_time=min_time)
+        for name, rate in rates.items():
+            out[f"{hidden}_{name}_updates_per_s"] = rate * len(batches)
+        for name in SAC_ADAMS:
+            if name != "ours":
+                out[f"{hidden}_{name}_vs_ours"] = rates[name] / rates["ours"]
+    out["threads"] = torch.get_num_threads()   # (SAC sets its cfg.threads, 1)
     return out
 
 
@@ -207,8 +302,8 @@ def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -
 def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1, 2)):
     """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward, clip,
     optimizer, logging), at the `tiny` and `small` presets' shapes and dropout, on two tasks of two
-    domains, in the dtype training uses here. Variants: the default (eager, fused AdamW), AdamW's
-    per-tensor foreach instead, and --compile; at 1 and 2 threads. Each is timed over its last steps
+    domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and --compile;
+    at 1 and 2 threads. Each is timed over its last steps
     (compiling excluded)."""
     import pretrain
     bf16 = pretrain.bf16_available(torch.device("cpu"))
@@ -218,17 +313,17 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
         for size, batch in shapes:
             preset = pretrain.PRESETS[size]
             for n_threads in threads:
-                for variant in ("default", "foreach", "compiled"):
+                for variant in ("default", "compiled"):
                     out = Path(tmp) / f"{size}-{variant}-{n_threads}"
-                    cfg = pretrain.TrainConfig(model_size=size, steps=steps, batch_size=batch, lr=1e-4,
-                                               warmup_steps=10, eval_episodes=0, log_every=steps // 3,
-                                               ckpt_every=10**9, threads=n_threads, out=str(out), bf16=bf16,
-                                               compile=variant == "compiled", suite=None,
-                                               dropout=preset.get("dropout", 0.2),
-                                               history_drop=preset.get("history_drop", 0.0))
-                    net = pretrain.build_model(cfg, datasets)
-                    opt = net.configure_optimizer(cfg.weight_decay, cfg.lr, fused=variant != "foreach")
-                    pretrain.train(net, datasets, cfg, optimizer=opt)
+                    run = pretrain.PretrainConfig(model_size=size, suite=None,
+                                                  dropout=preset.get("dropout", 0.2),
+                                                  history_drop=preset.get("history_drop", 0.0))
+                    loop = pretrain.TrainConfig(steps=steps, batch_size=batch, lr=1e-4, warmup_steps=10,
+                                                eval_episodes=0, log_every=steps // 3,
+                                                ckpt_every=10**9, threads=n_threads, bf16=bf16,
+                                                compile=variant == "compiled")
+                    net = pretrain.build_model(run, datasets)
+                    pretrain.train(net, None, datasets, loop, out)
                     last = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()][-1]
                     rows.append({"size": size, "batch": batch, "threads": n_threads, "variant": variant,
                                  "dtype": used_dtype(), "steps_per_s": last["steps_per_s"],
@@ -308,32 +403,31 @@ def bench_l2m(size="small", batch=128, n_envs=50):
     for name in ("lora", "l2m"):
         torch.manual_seed(0)
         net = M.MDDT(M.config_for(size))
-        if name == "lora":
-            finetune.prepare("lora", net, finetune.FinetuneConfig())
-            kw, extra = finetune.method_kwargs(net), None
+        if name == "lora":  # the paper's default settings of each method
+            method = finetune.prepare("lora", net, finetune.FinetuneConfig())
         else:
-            kw, extra, _ = continual.prepare("l2m", net, continual.ContinualConfig(), ["a"])
-            kw.state["task"] = 0
-            for B in net.peft.modulators.B.values():  # as if trained: every sample's LoRA differs
+            method = continual.prepare("l2m", net, continual.ContinualConfig(), ["a"])
+            for B in method.modulators.B.values():  # as if trained: every sample's LoRA differs
                 B.data.normal_(0.0, 0.02)
-        nets[name] = net, kw, extra, net.configure_optimizer(0.0, 1e-4)
+        nets[name] = net, method, net.configure_optimizer(0.0, 1e-4)
     mb, x = mddt_inputs(batch), mddt_inputs(n_envs, seed=1)
+    task = torch.zeros(batch, dtype=torch.long)
 
     def train_step(name):
-        net, kw, extra, opt = nets[name]
+        net, method, opt = nets[name]
+        kw, aux = method(net, mb, task)
         with torch.autocast("cpu", torch.bfloat16):
-            pred = net(**mb, **kw(mb))
-        loss = net.loss(pred.float(), mb["actions"], mb["act_mask"])
-        (loss + (extra(net, mb, pred) if extra else 0)).backward()
+            pred = net(**mb, **kw)
+        (net.loss(pred.float(), mb["actions"], mb["act_mask"]) + aux.get("loss", 0)).backward()
         opt.step()
         opt.zero_grad(set_to_none=True)
 
     @torch.no_grad()
     def decode(name):
-        net, kw, _, _ = nets[name]
+        net, method, _ = nets[name]
         net.eval()
         with torch.autocast("cpu", torch.bfloat16):
-            net.act(**x, **kw(x))
+            net.act(**x, **method(net, x, task[:n_envs])[0])
         net.train()
 
     rates = best_of({"lora_train_steps_per_s": lambda: train_step("lora"),
@@ -354,6 +448,9 @@ LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)
 # the recipe of the small preset (standardised states, history dropout 0.5, no dropout) on the tiny model
 LEARN_TRAIN = dict(model_size="tiny", steps=6000, batch_size=64, lr=1e-3, warmup_steps=500, dropout=0.0,
                    state_norm=True, history_drop=0.5, threads=1, eval_episodes=0, log_every=500, ckpt_every=10**9)
+
+
+RUN_FIELDS = {"model_size", "action_head", "dropout", "embed_ln", "history_drop", "state_norm", "context"}
 
 
 def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-open-v3", "door-open-v3",
@@ -380,14 +477,15 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
                 collect.write_dataset(root, task, arrays, info)
             spec = collect.task_spec(task)
             datasets = {task: collect.load_dataset(root / spec.domain / spec.name)}
-            cfg = pretrain.TrainConfig(**{**LEARN_TRAIN, **overrides, "suite": None, "tasks": task,
-                                          "out": str(Path(tmp) / "run")})
-            net = pretrain.build_model(cfg, datasets)
-            pretrain.train(net, datasets, cfg)
+            values = {**LEARN_TRAIN, **overrides}
+            run = pretrain.PretrainConfig(**{k: v for k, v in values.items() if k in RUN_FIELDS})
+            loop = pretrain.TrainConfig(**{k: v for k, v in values.items() if k not in RUN_FIELDS})
+            net = pretrain.build_model(run, datasets, loop.seed)
+            pretrain.train(net, None, datasets, loop, Path(tmp) / "run")
             ev = pretrain.evaluate(net, [task], datasets, episodes, pretrain.EVAL_SEED_OFFSET, label=task)["tasks"][task]
             rows.append({"task": task, "success": ev["success_rate"], "success_any": ev["success_rate_any"],
                          "return": ev["return"], "data_return_mean": datasets[task].meta["return_mean"],
-                         "updates": cfg.steps, "cpu_s": time.process_time() - cpu0,
+                         "updates": loop.steps, "cpu_s": time.process_time() - cpu0,
                          "wall_s": time.perf_counter() - wall0})
             print(f"learn {task}: success {ev['success_rate']:.2f} (any step {ev['success_rate_any']:.2f}) "
                   f"return {ev['return']:.0f} in {rows[-1]['cpu_s']:.0f} CPU s", file=sys.stderr)
@@ -398,7 +496,8 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
 def parse_overrides(text: str) -> dict:
     """'steps=500,lr=3e-4,state_norm=1' -> typed values (by TrainConfig's field types; data keys: numbers)."""
     import pretrain
-    types = {f.name: type(f.default) for f in dataclasses.fields(pretrain.TrainConfig) if f.default is not None}
+    types = {f.name: type(f.default) for cls in (pretrain.PretrainConfig, pretrain.TrainConfig)
+             for f in dataclasses.fields(cls) if f.default is not None}
     out = {}
     for item in filter(None, text.split(",")):
         k, _, v = item.partition("=")
@@ -412,35 +511,43 @@ def parse_overrides(text: str) -> dict:
     return out
 
 
-SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "train": bench_train,
-            "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m, "learn": bench_learn}
+SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "sac_adam": bench_sac_adam,
+            "train": bench_train, "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m,
+            "learn": bench_learn}
+NOT_DEFAULT = ("sac_adam", "learn")   # a one-off optimizer comparison (8 compiles); learn trains
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
+                               formatter_class=collect.HelpFormatter)
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--only", default=",".join(k for k in SECTIONS if k != "learn"),
-                   help=f"comma-separated sections of {', '.join(SECTIONS)} (default: all but learn, which trains)")
-    p.add_argument("--tasks", help="learn: comma-separated Meta-World tasks (default: the eight of its docstring)")
-    p.add_argument("--set", default="", help="learn: overrides, e.g. 'steps=500,lr=3e-4,state_norm=1'")
-    p.add_argument("--data", help="learn: reuse (or write) the scripted datasets here instead of a temp folder")
+    p.add_argument("--only", default=",".join(k for k in SECTIONS if k not in NOT_DEFAULT),
+                   help=f"comma-separated sections of {', '.join(SECTIONS)}")
+    p.add_argument("--tasks", help="learn: comma-separated Meta-World tasks (default: the eight "
+                   "of its docstring)")
+    p.add_argument("--set", help="learn: overrides, e.g. 'steps=500,lr=3e-4,state_norm=1' "
+                   "(default: none)")
+    p.add_argument("--data", help="learn: reuse (or write) the scripted datasets here (default: "
+                   "a temporary folder)")
     args = p.parse_args()
     names = [s.strip() for s in args.only.split(",") if s.strip()]
-    learn = dict(overrides=parse_overrides(args.set), data_root=args.data)
+    learn = dict(overrides=parse_overrides(args.set or ""), data_root=args.data)
     if args.tasks:
         learn["tasks"] = [t for t in args.tasks.split(",") if t.strip()]
     SECTIONS["learn"] = lambda: bench_learn(**learn)
     bad = [s for s in names if s not in SECTIONS]
     if bad:
-        raise collect.UserError(f"unknown section(s) {', '.join(bad)}; choose from {', '.join(SECTIONS)}")
-    result = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                          "python": platform.python_version()}}
+        raise collect.UserError(f"unknown section(s) {', '.join(bad)}; choose from "
+                                f"{', '.join(SECTIONS)}")
+    result = {"machine": {"cpu": platform.processor() or platform.machine(),
+                          "cores": os.cpu_count(), "python": platform.python_version()}}
     for name in names:
         print(f"running {name} ...", file=sys.stderr, flush=True)
         result[name] = SECTIONS[name]()
         if not args.json:
             for k, v in result[name].items():
-                print(f"{name:>6} {k:<45} {v:>14,.3f}" if isinstance(v, float) else f"{name:>6} {k:<45} {v}")
+                value = f"{v:>14,.3f}" if isinstance(v, float) else v
+                print(f"{name:>8} {k:<45} {value}")
     if args.json:
         print(json.dumps(result, indent=1))
 

@@ -1,19 +1,23 @@
 """Stage 1 of the L2M pipeline: environments, the dataset format, and the data collectors.
 
-    python collect.py --suite mt40 --policy scripted --episodes 100 --out data
-    python collect.py --suite dmc10 --policy sac --preset small --out data
-    python collect.py --import PATH --out data
+    python collect.py --suite mt40 --policy scripted --episodes 100    # -> data/small (--preset)
+    python collect.py --suite dmc10 --policy sac --preset small
+    python collect.py --import PATH --out data/paper
+    python collect.py --check                                           # validate data/small
 
 Everything later reads what this file writes:
   * `make_env(task)`: Meta-World and DMControl tasks behind one gymnasium-style interface whose
-    observations are the paper's 204-dim *unified state* (appendix 'MDDT': every observation type of
-    every task has its own slice; unused dims are zero), and `VecEnv`, which steps many of them as a batch.
-  * The dataset format (DESIGN section 4): one folder per task, `data/<domain>/<task>/`, holding
-    `observations.npy` (raw, unpadded), `actions.npy`, `rewards.npy`, `episode_ends.npy` and `meta.json`
-    (statistics, settings, sha256 of each array). `load_dataset` memory-maps and validates it and samples
-    context windows by index arithmetic, so a 100M-transition dataset never has to fit in memory.
+    observations are the paper's 204-dim *unified state* (appendix 'MDDT': every observation type
+    of every task has its own slice; unused dims are zero), and `VecEnv`, which steps many of them
+    as a batch.
+  * The dataset format (appendix 'Dataset'): one folder per task, `data/<domain>/<task>/`, holding
+    `observations.npy` (raw, unpadded), `actions.npy`, `rewards.npy`, `episode_ends.npy` and
+    `meta.json` (statistics, settings, sha256 of each array). `load_dataset` memory-maps and
+    validates it and samples context windows by index arithmetic, so a 100M-transition dataset
+    never has to fit in memory.
   * Collectors: `sac` (the paper's appendix 'Dataset': the whole replay buffer of a SAC agent),
-    `scripted` (Meta-World's expert policies under a noise schedule from random to expert), `random`.
+    `scripted` (Meta-World's expert policies under a noise schedule from random to expert),
+    `random`.
 """
 from __future__ import annotations
 
@@ -35,21 +39,23 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Facts from the paper and the authors' release (appendix 'Environments', 'MDDT', 'Dataset')
 
-CW10 = ["hammer", "push-wall", "faucet-close", "push-back", "stick-pull", "handle-press-side", "push",
-        "shelf-place", "window-close", "peg-unplug-side"]  # Continual World's fixed order
-MT40 = ["assembly", "basketball", "bin-picking", "box-close", "button-press", "button-press-topdown",
-        "button-press-topdown-wall", "button-press-wall", "coffee-button", "coffee-pull", "coffee-push",
-        "dial-turn", "disassemble", "door-close", "door-lock", "door-open", "door-unlock", "drawer-close",
-        "drawer-open", "faucet-open", "hand-insert", "handle-press", "handle-pull", "handle-pull-side",
-        "lever-pull", "peg-insert-side", "pick-out-of-hole", "pick-place", "pick-place-wall",
-        "plate-slide", "plate-slide-back", "plate-slide-back-side", "plate-slide-side", "reach",
-        "reach-wall", "soccer", "stick-push", "sweep", "sweep-into", "window-open"]
+CW10 = ["hammer", "push-wall", "faucet-close", "push-back", "stick-pull", "handle-press-side",
+        "push", "shelf-place", "window-close", "peg-unplug-side"]  # Continual World's fixed order
+MT40 = ["assembly", "basketball", "bin-picking", "box-close", "button-press",
+        "button-press-topdown", "button-press-topdown-wall", "button-press-wall", "coffee-button",
+        "coffee-pull", "coffee-push", "dial-turn", "disassemble", "door-close", "door-lock",
+        "door-open", "door-unlock", "drawer-close", "drawer-open", "faucet-open", "hand-insert",
+        "handle-press", "handle-pull", "handle-pull-side", "lever-pull", "peg-insert-side",
+        "pick-out-of-hole", "pick-place", "pick-place-wall", "plate-slide", "plate-slide-back",
+        "plate-slide-back-side", "plate-slide-side", "reach", "reach-wall", "soccer", "stick-push",
+        "sweep", "sweep-into", "window-open"]
 DMC10 = ["cartpole-balance", "finger-turn_easy", "finger-turn_hard", "fish-upright", "hopper-stand",
          "pendulum-swingup", "point_mass-easy", "reacher-hard", "walker-run", "walker-stand"]
-DMC6 = ["ball_in_cup-catch", "cartpole-swingup", "cheetah-run", "finger-spin", "reacher-easy", "walker-walk"]
+DMC6 = ["ball_in_cup-catch", "cartpole-swingup", "cheetah-run", "finger-spin", "reacher-easy",
+        "walker-walk"]
 SUITES = {
     "mt40": [t + "-v3" for t in MT40], "cw10": [t + "-v3" for t in CW10],
     "mt50": [t + "-v3" for t in MT40 + CW10], "dmc10": DMC10, "dmc6": DMC6, "dmc16": DMC10 + DMC6,
@@ -60,28 +66,33 @@ MAX_ACT_DIM = 6     # actions are padded to 6 tokens
 # DMControl observation type -> (first index, width) in the unified state; Meta-World uses 0..38.
 UNIFIED_LAYOUT = {
     "orientations": (0, 14), "velocity": (14, 27), "position": (41, 8), "touch": (49, 5),
-    "target_position": (54, 2), "dist_to_target": (56, 1), "joint_angles": (57, 21), "upright": (78, 1),
+    "target_position": (54, 2), "dist_to_target": (56, 1), "joint_angles": (57, 21),
+    "upright": (78, 1),
     "target": (79, 3), "head_height": (82, 1), "extremities": (83, 12), "torso_vertical": (95, 3),
     "com_velocity": (98, 3), "arm_pos": (101, 16), "arm_vel": (117, 8), "hand_pos": (125, 4),
     "object_pos": (129, 4), "object_vel": (133, 3), "target_pos": (136, 4), "orientation": (140, 2),
     "to_target": (142, 2), "joints": (144, 14), "body_velocities": (158, 45), "height": (203, 1),
 }
-REWARD_SCALE = {"metaworld": 200.0, "dmcontrol": 100.0}  # RTGs land roughly in [0, 10] (section 2.3)
+# RTGs land roughly in [0, 10] (section 2.3)
+REWARD_SCALE = {"metaworld": 200.0, "dmcontrol": 100.0}
 EPISODE_STEPS = {"metaworld": 200, "dmcontrol": 1000}
-# DMControl [random-policy return, mean return of the authors' dataset]: the constants of the paper's
-# data-normalized score, (score - random) / (data mean - random) (appendix 'Environments').
+# DMControl [random-policy return, mean return of the authors' dataset]: the constants of the
+# paper's data-normalized score, (score - random) / (data mean - random) (appendix 'Environments').
 DMC_RANDOM_AND_DATA_MEAN = {
     "ball_in_cup-catch": (0.0, 926.719), "cartpole-balance": (350.391, 938.506),
-    "cartpole-swingup": (27.414, 766.15), "cheetah-run": (3.207, 324.045), "finger-spin": (0.2, 834.629),
-    "finger-turn_easy": (57.8, 800.645), "finger-turn_hard": (40.6, 676.144),
-    "fish-upright": (229.406, 547.962), "hopper-stand": (1.296, 266.783), "pendulum-swingup": (0.0, 614.491),
-    "point_mass-easy": (1.341, 779.273), "reacher-easy": (33.0, 849.241), "reacher-hard": (8.0, 779.947),
-    "walker-run": (23.427, 344.794), "walker-stand": (134.701, 816.322), "walker-walk": (30.193, 773.174),
+    "cartpole-swingup": (27.414, 766.15), "cheetah-run": (3.207, 324.045),
+    "finger-spin": (0.2, 834.629), "finger-turn_easy": (57.8, 800.645),
+    "finger-turn_hard": (40.6, 676.144), "fish-upright": (229.406, 547.962),
+    "hopper-stand": (1.296, 266.783), "pendulum-swingup": (0.0, 614.491),
+    "point_mass-easy": (1.341, 779.273), "reacher-easy": (33.0, 849.241),
+    "reacher-hard": (8.0, 779.947), "walker-run": (23.427, 344.794),
+    "walker-stand": (134.701, 816.322), "walker-walk": (30.193, 773.174),
 }
 # Maximum return in the authors' datasets: the target return when acting on their imported data.
 PAPER_TARGET_RETURN = {
     "assembly": 1285.642, "basketball": 1597.018, "bin-picking": 1308.598, "box-close": 1127.9013,
-    "button-press": 1604.5227, "button-press-topdown": 1384.7, "button-press-topdown-wall": 1388.598,
+    "button-press": 1604.5227, "button-press-topdown": 1384.7,
+    "button-press-topdown-wall": 1388.598,
     "button-press-wall": 1614.572, "coffee-button": 1698.32, "coffee-pull": 1475.0727,
     "coffee-push": 1694.6847, "dial-turn": 1887.328, "disassemble": 1536.4567, "door-close": 1587.8,
     "door-lock": 1831.5373, "door-open": 1608.812, "door-unlock": 1794.7213, "drawer-close": 1880.0,
@@ -96,10 +107,10 @@ PAPER_TARGET_RETURN = {
     "stick-push": 1629.2633, "sweep": 1560.82, "sweep-into": 1815.9427, "window-close": 1559.3093,
     "window-open": 1717.4207,
     "ball_in_cup-catch": 1000.0, "cartpole-balance": 993.194, "cartpole-swingup": 857.492,
-    "cheetah-run": 451.274, "finger-spin": 987.0, "finger-turn_easy": 1000.0, "finger-turn_hard": 1000.0,
-    "fish-upright": 999.433, "hopper-stand": 975.575, "pendulum-swingup": 1000.0,
-    "point_mass-easy": 998.373, "reacher-easy": 1000.0, "reacher-hard": 1000.0, "walker-run": 513.464,
-    "walker-stand": 999.82, "walker-walk": 982.159,
+    "cheetah-run": 451.274, "finger-spin": 987.0, "finger-turn_easy": 1000.0,
+    "finger-turn_hard": 1000.0, "fish-upright": 999.433, "hopper-stand": 975.575,
+    "pendulum-swingup": 1000.0, "point_mass-easy": 998.373, "reacher-easy": 1000.0,
+    "reacher-hard": 1000.0, "walker-run": 513.464, "walker-stand": 999.82, "walker-walk": 982.159,
 }
 
 
@@ -116,7 +127,21 @@ def run_main(main) -> None:
         sys.exit(2)
 
 
-# ----------------------------------------------------------------------------------------------------
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose own errors (an unknown flag, a non-number) are one UserError line too."""
+
+    def error(self, message):
+        raise UserError(f"{message} (see --help)")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """--help shows every flag's default; a flag whose default is None explains it in its help."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+# --------------------------------------------------------------------------------------------------
 # Task names
 
 ALL_TASKS = SUITES["mt50"] + SUITES["dmc16"]
@@ -124,7 +149,7 @@ _ALIASES = {re.sub(r"-v[0-9]$", "", t).replace("_", "-"): t for t in ALL_TASKS}
 
 
 def canonical_task(name: str) -> str:
-    """'hammer', 'hammer-v2', 'hammer-v3' -> 'hammer-v3'; 'cheetah_run', 'cheetah-run' -> 'cheetah-run'."""
+    """'hammer', 'hammer-v2', 'hammer-v3' -> 'hammer-v3'; 'cheetah_run' -> 'cheetah-run'."""
     key = re.sub(r"[-_]v[0-9]$", "", name.strip().lower()).replace("_", "-")
     if key not in _ALIASES:
         raise UserError(f"unknown task {name!r}; valid tasks: {', '.join(ALL_TASKS)}")
@@ -136,11 +161,15 @@ def resolve_tasks(suite: str | None = None, tasks: str | None = None) -> list[st
     if bool(suite) == bool(tasks):
         raise UserError("give exactly one of --suite and --tasks")
     if tasks:
-        return [canonical_task(t) for t in tasks.split(",") if t.strip()]
+        names = [canonical_task(t) for t in tasks.split(",") if t.strip()]
+        if not names:
+            raise UserError(f"--tasks {tasks!r} names no task; e.g. --tasks hammer-v3,cheetah-run")
+        return names
     names = []
     for s in suite.lower().split("+"):
         if s not in SUITES:
-            raise UserError(f"unknown suite {s!r}; valid suites: {', '.join(SUITES)} (join with '+')")
+            raise UserError(f"unknown suite {s!r}; valid suites: {', '.join(SUITES)} "
+                            "(join with '+')")
         names += SUITES[s]
     return names
 
@@ -196,24 +225,27 @@ def task_spec(task: str) -> TaskSpec:
 
 
 def to_unified(spec: TaskSpec, raw: np.ndarray) -> np.ndarray:
-    """Raw observations (..., obs_dim) -> unified states (..., 204), zero where the task has no data."""
+    """Raw observations (..., obs_dim) -> unified states (..., 204), zero in the dims the task
+    does not have."""
     out = np.zeros(raw.shape[:-1] + (STATE_DIM,), np.float32)
     out[..., spec.index] = raw
     return out
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Environments: reset() -> (obs, info); step(a) -> (obs, reward, terminated, truncated, info)
 
 class MetaWorldEnv:
-    """A Meta-World v3 task; object and goal positions are re-drawn at every reset (goal observable)."""
+    """A Meta-World v3 task; object and goal positions re-drawn at every reset (goal observed)."""
 
     def __init__(self, task: str, seed: int = 0):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
         self.spec = task_spec(task)
         env = ALL_V3_ENVIRONMENTS[self.spec.name]()
-        env._partially_observable = False   # the MT benchmarks' setting: the goal is part of the state
-        env.__dict__.pop("sawyer_observation_space", None)  # cached while the goal was hidden: it clips
+        # the MT benchmarks' setting: the goal is part of the state
+        env._partially_observable = False
+        # cached while the goal was hidden: it would clip the goal dims
+        env.__dict__.pop("sawyer_observation_space", None)
         env._freeze_rand_vec = False        # new object/goal positions every episode ...
         env.seeded_rand_vec = True          # ... drawn from the env's own seeded generator
         env._set_task_called = True
@@ -267,7 +299,8 @@ class DMControlEnv:
 
     def get_rng_state(self):  # the task's initial-state randomness: for exact resumes
         kind, key, pos, has_gauss, gauss = self.env.task.random.get_state()
-        return {"key": torch.from_numpy(key.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "gauss": gauss}
+        return {"key": torch.from_numpy(key.astype(np.int64)), "pos": pos, "has_gauss": has_gauss,
+                "gauss": gauss}
 
     def set_rng_state(self, s):
         self.env.task.random.set_state(("MT19937", s["key"].numpy().astype(np.uint32), s["pos"],
@@ -313,14 +346,15 @@ class VecEnv:
             self.obs[i], rewards[i] = obs, r
             self.returns[i] += r
             self.lengths[i] += 1
-            # success as the authors' code records it: the flag at the episode's last step; also any step
+            # success as the authors' code records it: the flag at the episode's last step;
+            # success_any: at any step
             self.success[i] = info.get("success", False)
             self.success_any[i] |= self.success[i]
             self.done[i] = term or trunc
         return self.obs.copy(), rewards, self.done.copy()
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Progress with an ETA (stderr, at most once a second)
 
 class Progress:
@@ -340,16 +374,18 @@ class Progress:
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 1e6 else "?"
         print(f"\r{self.label} {done}/{self.total} ({100 * done / max(self.total, 1):.0f}%) "
-              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr, flush=True)
+              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr,
+              flush=True)
         if done >= self.total:
             print(file=sys.stderr, flush=True)
 
 
-# ----------------------------------------------------------------------------------------------------
-# The dataset format (DESIGN section 4)
+# --------------------------------------------------------------------------------------------------
+# The dataset format (appendix 'Dataset'): OUT/<domain>/<task>/{arrays .npy, meta.json}
 
 ARRAYS = {  # file -> dtype
-    "observations": np.float32, "actions": np.float32, "rewards": np.float32, "episode_ends": np.int64,
+    "observations": np.float32, "actions": np.float32, "rewards": np.float32,
+    "episode_ends": np.int64,
 }
 
 
@@ -382,8 +418,8 @@ def read_json(path) -> dict:
     try:
         return json.loads(Path(path).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file was "
-                        "edited: remove that run folder and run it again")
+        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file "
+                        "was edited: remove that run folder and run it again")
 
 
 def read_checkpoint(path, device="cpu") -> dict:
@@ -393,13 +429,13 @@ def read_checkpoint(path, device="cpu") -> dict:
     except FileNotFoundError:
         raise UserError(f"{path}: no such checkpoint")
     except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
-        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or foreign "
-                        "file; make it again with the stage that wrote it")
+        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or "
+                        "foreign file; make it again with the stage that wrote it")
 
 
 def task_score(result: dict) -> float | None:
-    """The paper's per-task measure of one evaluated task: success rate on Meta-World, normalized score
-    on DMControl (None where undefined: the data's mean return equals random's)."""
+    """The paper's per-task measure of one evaluated task: success rate on Meta-World, normalized
+    score on DMControl (None where undefined: the data's mean return equals random's)."""
     return result["success_rate"] if "success_rate" in result else result.get("normalized_score")
 
 
@@ -421,14 +457,15 @@ def pid_alive(pid: int) -> bool:
 
 
 def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
-    """Write one task's dataset to `folder/<domain>/<task>/` atomically: into a temporary folder that is
-    renamed only when complete, so a killed run never leaves a complete-looking dataset behind."""
+    """Write one task's dataset to `folder/<domain>/<task>/` atomically: into a temporary folder
+    that is renamed only when complete, so a killed run never leaves a complete-looking dataset."""
     spec = task_spec(task)
     final = Path(folder) / spec.domain / spec.name
     tmp = final.parent / f".{spec.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    meta = {"task": spec.name, "domain": spec.domain, "obs_dim": spec.obs_dim, "act_dim": spec.act_dim}
+    meta = {"task": spec.name, "domain": spec.domain, "obs_dim": spec.obs_dim,
+            "act_dim": spec.act_dim}
     for name, dtype in ARRAYS.items():
         np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype))
     returns = episode_stats(arrays["rewards"], arrays["episode_ends"])
@@ -466,16 +503,16 @@ class Dataset:
 
     @property
     def target_return(self) -> float:
-        """What acting conditions on: the maximum return in the dataset (appendix 'Pre-training')."""
+        """What acting conditions on: the dataset's maximum return (appendix 'Pre-training')."""
         if self.meta.get("collector") == "import":
             return PAPER_TARGET_RETURN[base_name(self.spec.name)]
         return float(self.meta["return_max"])
 
     def sample(self, n: int, context: int, rng: np.random.Generator) -> dict:
-        """n windows of `context` consecutive timesteps, uniform over every window that lies inside one
-        episode. Rewards and RTGs are divided by the domain's reward scale (section 2.3); states are
-        padded to 204 dims and actions to 6 (padding is 0; `act_dim` says how many are real)."""
-        valid = self.episode_ends - self.episode_starts - context + 1      # window starts per episode
+        """n windows of `context` consecutive timesteps, uniform over every window that lies inside
+        one episode. Rewards and RTGs are divided by the domain's reward scale (section 2.3); states
+        are padded to 204 dims and actions to 6 (padding is 0; `act_dim` says how many are real)."""
+        valid = self.episode_ends - self.episode_starts - context + 1   # window starts per episode
         cum = np.cumsum(valid)
         u = rng.integers(0, cum[-1], size=n)
         ep = np.searchsorted(cum, u, side="right")
@@ -496,42 +533,58 @@ class Dataset:
         }
 
 
+def remake(path: Path, meta: dict | None = None) -> str:
+    """How to replace a bad dataset folder: from the authors' files again if it was imported (an
+    input to find, not a file to delete), else by collecting it again."""
+    root, how = path.parent.parent, (meta or {}).get("collector")
+    if how == "import":
+        src = meta.get("source", "PATH")
+        return f"import it again from the authors' files: `collect.py --import {src} --out {root}`"
+    policy = f" --policy {how}" if how in ("sac", "scripted", "random") else ""
+    return (f"remove {path} and collect it again: `collect.py --tasks {path.name}{policy} "
+            f"--out {root}`")
+
+
 def load_dataset(path, verify: bool = True) -> Dataset:
-    """Memory-map one task's dataset folder and check it. Any failed check raises a UserError that names
-    the file and what is wrong. `verify` also hashes every array and scans the values (reads it all once)."""
+    """Memory-map one task's dataset folder and check it. Any failed check raises a UserError that
+    names the file and what is wrong. `verify` also hashes every array and scans the values (reads
+    it all once)."""
     path = Path(path)
     if not (path / "meta.json").exists():
         what = "no dataset" if not path.exists() else "an incomplete dataset (no meta.json)"
-        raise UserError(f"{path}: {what}; make it with `python collect.py --tasks {path.name} --out "
-                        f"{path.parent.parent}` or import the authors' data with `--import`")
+        raise UserError(f"{path}: {what}; make it with `python collect.py --tasks {path.name} "
+                        f"--out {path.parent.parent}` or import the authors' data with `--import`")
     try:
         meta = json.loads((path / "meta.json").read_text())
         spec = task_spec(meta["task"])
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise UserError(f"{path / 'meta.json'}: corrupt ({e}); delete the folder and collect it again")
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+        raise UserError(f"{path / 'meta.json'}: corrupt ({e}); {remake(path)}")
     arrays = {}
     for name, dtype in ARRAYS.items():
         f = path / f"{name}.npy"
         try:
             arrays[name] = np.load(f, mmap_mode="r")
         except (OSError, ValueError, EOFError) as e:
-            raise UserError(f"{f}: unreadable or truncated ({e}); delete the folder and collect it again")
+            raise UserError(f"{f}: unreadable or truncated ({e}); {remake(path, meta)}")
         if arrays[name].dtype != dtype:
             raise UserError(f"{f}: dtype {arrays[name].dtype}, expected {np.dtype(dtype).name}")
     n = len(arrays["rewards"])
     shapes = {"observations": (n, spec.obs_dim), "actions": (n, spec.act_dim), "rewards": (n,)}
     for name, shape in shapes.items():
         if arrays[name].shape != shape:
-            raise UserError(f"{path / name}.npy: shape {arrays[name].shape}, expected {shape} for {spec.name}")
+            raise UserError(f"{path / name}.npy: shape {arrays[name].shape}, expected {shape} for "
+                            f"{spec.name}")
     ends = arrays["episode_ends"]
-    if ends.ndim != 1 or len(ends) == 0 or ends[-1] != n or np.any(np.diff(ends) <= 0) or ends[0] <= 0:
-        raise UserError(f"{path}/episode_ends.npy: must be strictly increasing episode end indices ending at {n}")
+    bad = ends.ndim != 1 or len(ends) == 0 or ends[0] <= 0 or ends[-1] != n
+    if bad or np.any(np.diff(ends) <= 0):
+        raise UserError(f"{path}/episode_ends.npy: must be strictly increasing episode end indices "
+                        f"ending at {n}")
     if verify:
         for name in ARRAYS:
             f = path / f"{name}.npy"
             if meta.get("sha256", {}).get(f.name) != sha256(f):
-                raise UserError(f"{f}: sha256 does not match meta.json (the file changed or is corrupt); "
-                                "collect it again")
+                raise UserError(f"{f}: sha256 does not match meta.json (the file changed or is "
+                                f"corrupt); {remake(path, meta)}")
         chunk = 1 << 20
         for name in ("observations", "actions", "rewards"):
             for i in range(0, n, chunk):
@@ -544,17 +597,19 @@ def load_dataset(path, verify: bool = True) -> Dataset:
 
 
 def normalized_score(task: str, score: float, meta: dict | None = None) -> float:
-    """DMControl's data-normalized score (score - random) / (data mean - random) (appendix 'Environments').
-    The random reference is the paper's random-policy return (a property of the task; `--policy random`
-    measures it); the data mean is the dataset's own when we collected it, the paper's for imported data."""
+    """DMControl's data-normalized score (score - random) / (data mean - random) (appendix
+    'Environments'). The random reference is the paper's random-policy return (a property of the
+    task; `--policy random` measures it); the data mean is the dataset's own when we collected it,
+    the paper's for imported data."""
     random, data_mean = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))]
     if meta is not None and meta.get("collector") != "import" and meta["return_mean"] > random:
-        data_mean = meta["return_mean"]  # (a dataset no better than random has no scale: the paper's then)
+        # (a dataset no better than random has no scale: the paper's mean then)
+        data_mean = meta["return_mean"]
     return (score - random) / (data_mean - random)
 
 
-# ----------------------------------------------------------------------------------------------------
-# Collectors. Each returns the arrays of the dataset format plus the settings to record in meta.json.
+# --------------------------------------------------------------------------------------------------
+# Collectors. Each returns the arrays of the dataset format and the settings meta.json records.
 
 def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | None = None) -> dict:
     """Run `episodes` full episodes of `policy(obs, episode) -> action` and record every transition
@@ -591,22 +646,27 @@ def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[
     return data, {"collector": "random"}
 
 
-def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0, noise_end: float = 0.0,
-                     noise_frac: float = 0.25, progress=None) -> tuple[dict, dict]:
-    """Meta-World's scripted expert, epsilon-random: with probability eps a step takes a uniform random
-    action. eps falls linearly from `noise_start` (first episode) to `noise_end` over the first `noise_frac`
-    of the episodes and stays there, the shape of a SAC replay buffer (the paper's data): a short random
-    phase, then mostly competent behaviour. noise_frac 1 spreads the fall over the whole dataset."""
+def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0,
+                     noise_end: float = 0.0, noise_frac: float = 0.25,
+                     progress=None) -> tuple[dict, dict]:
+    """Meta-World's scripted expert, epsilon-random: with probability eps a step takes a uniform
+    random action. eps falls linearly from `noise_start` (first episode) to `noise_end` over the
+    first `noise_frac` of the episodes and stays there, the shape of a SAC replay buffer (the
+    paper's data): a short random phase, then mostly competent behaviour. noise_frac 1 spreads the
+    fall over the whole dataset."""
     spec = task_spec(task)
     if spec.domain != "metaworld":
-        raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; use sac or random")
+        raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; "
+                        "use sac or random")
     import warnings
     from metaworld.policies import ENV_POLICY_MAP
-    warnings.filterwarnings("ignore", message="Constant.*may be too high")  # metaworld's experts warn
+    # metaworld's experts warn about their own gains
+    warnings.filterwarnings("ignore", message="Constant.*may be too high")
     expert, rng = ENV_POLICY_MAP[spec.name](), np.random.default_rng(seed)
     fall = max(1, round(noise_frac * episodes))  # episodes over which eps falls
-    eps = np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [noise_start, noise_end]) \
-        if episodes > 1 else np.array([noise_end])
+    eps = np.array([noise_end])
+    if episodes > 1:
+        eps = np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [noise_start, noise_end])
 
     def policy(obs, ep):
         if rng.random() < eps[ep]:
@@ -618,32 +678,35 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
                   "noise_frac": noise_frac}
 
 
-# ----------------------------------------------------------------------------------------------------
-# SAC, the paper's data collector (appendix 'Dataset'): one expert per task, trained online; its whole
-# replay buffer (random to expert behaviour) is the dataset.
+# --------------------------------------------------------------------------------------------------
+# SAC, the paper's data collector (appendix 'Dataset'): one expert per task, trained online; its
+# whole replay buffer (random to expert behaviour) is the dataset.
 #
-# * The networks of Continual World (Wolczyk et al. 2021) for actor and critic: "4 linear layers with
-#   256 neurons, LayerNorm after the first layer, LeakyReLU activations" with slope 0.01; 1024 neurons
-#   for DMControl. The authors' code (ml-jku/L2M `create_cwnet`, net_arch [256, 256, 256]) makes that
-#   3 hidden layers + the output layer, Linear-LayerNorm-Tanh, (Linear-LeakyReLU(0.01)) x 2, Linear:
-#   a Tanh after the LayerNorm, as in Continual World (`ln_act="leaky_relu"`: the sentence literally).
-# * Everything else at stable-baselines3's SAC defaults: Adam 3e-4, batch 256, gamma 0.99, tau 0.005
-#   after every gradient step, automatic entropy tuning (alpha from 1.0, target entropy -act_dim), twin
-#   critics, tanh-squashed Gaussian with log_std in [-20, 2], 100 random steps first; only termination
-#   stops bootstrapping. Meta-World: 50 gradient steps after every 50 environment steps; DMControl: 1.
-# * Speed: the networks are plain functions of weight tensors, the twin critics one ensemble (a leading
-#   dimension of 2: one batched matmul per layer for both), gradients from torch.func.grad, Adam and the
-#   Polyak update `_foreach` ops. So one update is one pure function that torch.compile turns into a
-#   single graph of fused loops; `bf16` runs the hidden h x h matmuls in bfloat16 (AMX) while the first
-#   and last layers, losses, master weights and Adam stay fp32. bench.py measures the update.
+# * The networks of Continual World (Wolczyk et al. 2021) for actor and critic: "4 linear layers
+#   with 256 neurons, LayerNorm after the first layer, LeakyReLU activations" with slope 0.01; 1024
+#   neurons for DMControl. The authors' code (ml-jku/L2M `create_cwnet`, net_arch [256, 256, 256])
+#   makes that 3 hidden layers + the output layer, Linear-LayerNorm-Tanh, (Linear-LeakyReLU(0.01))
+#   x 2, Linear: a Tanh after the LayerNorm, as in Continual World (`ln_act="leaky_relu"`: the
+#   sentence literally).
+# * Everything else at stable-baselines3's SAC defaults: Adam 3e-4, batch 256, gamma 0.99, tau
+#   0.005 after every gradient step, automatic entropy tuning (alpha from 1.0, target entropy
+#   -act_dim), twin critics, tanh-squashed Gaussian with log_std in [-20, 2], 100 random steps
+#   first; only termination stops bootstrapping. Meta-World: 50 gradient steps after every 50
+#   environment steps; DMControl: 1 after every step.
+# * Speed: the networks are plain functions of weight tensors, the twin critics one ensemble (a
+#   leading dimension of 2: one batched matmul per layer for both), gradients from torch.func.grad,
+#   Adam and the Polyak update `_foreach` ops. So one update is one pure function that
+#   torch.compile turns into a single graph of fused loops; `bf16` runs the hidden h x h matmuls in
+#   bfloat16 (AMX) while the first and last layers, losses, master weights and Adam stay fp32.
+#   bench.py measures the update (section `sac`) and this Adam against torch's (`sac_adam`).
 
 @dataclass
 class SACConfig:
     """Paper defaults for Meta-World; `SACConfig.dmcontrol()` gives DMControl's."""
     hidden: int = 256              # 1024 for DMControl
-    n_hidden: int = 3              # hidden layers; + the output layer = the paper's "4 linear layers"
-    ln_act: str = "tanh"           # activation after the first layer's LayerNorm (authors' code: Tanh)
-    leaky_slope: float = 0.01      # LeakyReLU slope of the other hidden layers (paper: 0.01; CW: 0.2)
+    n_hidden: int = 3              # hidden layers; + the output layer: "4 linear layers"
+    ln_act: str = "tanh"           # activation after the first layer's LayerNorm (authors' code)
+    leaky_slope: float = 0.01      # LeakyReLU slope of the other hidden layers (paper; CW: 0.2)
     lr: float = 3e-4               # Adam, for actor, critics and entropy coefficient (SB3 default)
     batch_size: int = 256
     gamma: float = 0.99
@@ -654,10 +717,10 @@ class SACConfig:
     log_std_max: float = 2.0
     learning_starts: int = 100     # uniformly random actions for the first 100 steps (SB3 default)
     update_every: int = 50         # environment steps between training phases (SB3 train_freq)
-    gradient_steps: int = 50       # gradient steps per phase: Meta-World 50 every 50, DMControl 1 every 1
+    gradient_steps: int = 50       # per phase: Meta-World 50 every 50, DMControl 1 every 1
     # speed knobs: how fast the update runs, not what it computes (bf16: up to rounding)
-    compile: bool = True           # torch.compile the update: ~40 s once (a few s with inductor's cache)
-    bf16: bool = True              # bfloat16 matmuls in the hidden h x h layers (False: all fp32, as SB3)
+    compile: bool = True           # torch.compile the update: ~40 s once (s with inductor's cache)
+    bf16: bool = True              # bfloat16 matmuls in the hidden h x h layers (False: as SB3)
     threads: int = 1               # torch intra-op threads (1: run one process per core instead)
 
     @classmethod
@@ -669,13 +732,13 @@ class SACConfig:
         return cls(**{"hidden": 1024, "update_every": 1, "gradient_steps": 1, **kw})
 
 
-# ----------------------------------------------------------------------------------------------------
-# Networks: n independent MLPs evaluated at once; weights (n, fan_in, fan_out), activations (n, B, dim)
+# --------------------------------------------------------------------------------------------------
+# Networks: n independent MLPs at once; weights (n, fan_in, fan_out), activations (n, B, dim)
 
 def init_mlp(n: int, inp: int, out: int, cfg: SACConfig, gen: torch.Generator) -> dict:
-    """Weights of n MLPs inp -> hidden x n_hidden -> out, initialised like nn.Linear / nn.LayerNorm."""
+    """Weights of n MLPs inp -> hidden x n_hidden -> out, initialised as nn.Linear, nn.LayerNorm."""
     def linear(fan_in, fan_out):
-        bound = 1 / math.sqrt(fan_in)       # nn.Linear's default: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
+        bound = 1 / math.sqrt(fan_in)       # nn.Linear's: U(-1/sqrt(fan_in), 1/sqrt(fan_in))
         return ((torch.rand(n, fan_in, fan_out, generator=gen) * 2 - 1) * bound,
                 (torch.rand(n, 1, fan_out, generator=gen) * 2 - 1) * bound)
     h = cfg.hidden
@@ -695,7 +758,8 @@ def _tanh(x: torch.Tensor) -> torch.Tensor:
 
 
 def mlp(p: dict, x: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
-    """x (n, B, inp) -> (n, B, out): Linear-LayerNorm-act, (Linear-LeakyReLU) x (n_hidden - 1), Linear.
+    """x (n, B, inp) -> (n, B, out): Linear-LayerNorm-act, (Linear-LeakyReLU) x (n_hidden - 1)
+    and a last Linear.
 
     The hidden h x h layers run in the dtype of their weights (see `lowp`); the first layer (small,
     raw observations) and the output layer (Q-values, action means) always in float32.
@@ -747,7 +811,7 @@ def twin_q(p: dict, obs: torch.Tensor, act: torch.Tensor, cfg: SACConfig) -> tor
     return mlp(p, x.expand(2, *x.shape), cfg).squeeze(-1)
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Adam (torch.optim.Adam's arithmetic, SB3's defaults) on lists of tensors
 
 class Adam:
@@ -782,14 +846,16 @@ class Adam:
         self.beta_pows.copy_(state["beta_pows"])
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # The agent
 
 def _clone(x):
     if isinstance(x, torch.Tensor):
         return x.clone()
     if isinstance(x, (dict, list)):
-        return {k: _clone(v) for k, v in x.items()} if isinstance(x, dict) else [_clone(v) for v in x]
+        if isinstance(x, dict):
+            return {k: _clone(v) for k, v in x.items()}
+        return [_clone(v) for v in x]
     return x
 
 
@@ -814,9 +880,11 @@ class SAC:
         # refreshed right after each weight update, where inductor fuses the cast into Adam's loop
         self.actor_lp, self.critic_lp, self.target_lp = (
             lowp(p, cfg) for p in (self.actor, self.critic, self.critic_target))
-        self._step = torch.compile(self._update, fullgraph=True, dynamic=False) if cfg.compile else self._update
+        self._step = self._update
+        if cfg.compile:
+            self._step = torch.compile(self._update, fullgraph=True, dynamic=False)
 
-    # -- acting --------------------------------------------------------------------------------------
+    # -- acting ------------------------------------------------------------------------------------
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """obs (obs_dim,) or (n, obs_dim) -> actions in [-1, 1] (float32), same leading shape."""
@@ -826,9 +894,10 @@ class SAC:
         a = policy(self.actor, xb, self.cfg, noise)[0].numpy()   # fp32 weights: the exact network
         return a[0] if x.dim() == 1 else a
 
-    # -- learning ------------------------------------------------------------------------------------
+    # -- learning ----------------------------------------------------------------------------------
     def update(self, obs, act, rew, next_obs, done) -> dict:
-        """One gradient step on a batch: (B, obs_dim), (B, act_dim), (B,), (B, obs_dim), (B,) tensors.
+        """One gradient step on a batch: obs (B, obs_dim), act (B, act_dim), rew (B,), next_obs
+        (B, obs_dim), done (B,) tensors.
 
         `done` is 1 only where the episode *terminated*; time-limit truncations bootstrap.
         Returns the losses as 0-dim tensors (no synchronisation: call .item() only when logging).
@@ -840,8 +909,9 @@ class SAC:
 
     def _update(self, obs, act, rew, next_obs, done, noise):
         cfg = self.cfg
-        alpha = self.log_alpha.exp()                    # the coefficient *before* this step's update
-        noise_pi, noise_next = noise.unbind(0)   # the action on obs is only needed after the critic step
+        alpha = self.log_alpha.exp()             # the coefficient *before* this step's update
+        # (the action on obs is only needed after the critic step)
+        noise_pi, noise_next = noise.unbind(0)
 
         # 1. critics: regress both Q-networks on the soft TD target of the target critics
         a_next, logp_next = policy(self.actor_lp, next_obs, cfg, noise_next)
@@ -877,13 +947,15 @@ class SAC:
         return {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha_loss": alpha_loss,
                 "alpha": alpha, "q": q.mean(), "entropy": -logp.mean()}
 
-    # -- checkpoints ---------------------------------------------------------------------------------
+    # -- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Everything a resumed run needs (copies): weights, Adam moments, log_alpha, the torch RNG."""
-        return _clone({"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target,
-                       "log_alpha": self.log_alpha, "actor_opt": self.actor_opt.state_dict(),
-                       "critic_opt": self.critic_opt.state_dict(), "torch_rng": torch.get_rng_state(),
-                       "config": asdict(self.cfg)})
+        """Everything a resumed run needs (copies): weights, Adam moments, log_alpha, torch's
+        RNG."""
+        return _clone({"actor": self.actor, "critic": self.critic,
+                       "critic_target": self.critic_target, "log_alpha": self.log_alpha,
+                       "actor_opt": self.actor_opt.state_dict(),
+                       "critic_opt": self.critic_opt.state_dict(),
+                       "torch_rng": torch.get_rng_state(), "config": asdict(self.cfg)})
 
     def load_state_dict(self, state: dict) -> None:
         # copy in place: the compiled update keeps pointing at the same tensors
@@ -899,18 +971,18 @@ class SAC:
             _refresh(lp, p)
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Data collection: SAC online in one environment; the whole replay buffer is the dataset
 
 class ReplayBuffer:
-    """Every transition of the run, in order (nothing is ever overwritten: it becomes the dataset)."""
+    """Every transition of the run, in order (nothing is overwritten: it becomes the dataset)."""
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int):
         self.obs = torch.zeros(capacity, obs_dim)
         self.act = torch.zeros(capacity, act_dim)
         self.rew = torch.zeros(capacity)
         self.next_obs = torch.zeros(capacity, obs_dim)
-        self.done = torch.zeros(capacity)        # 1.0 where the episode *terminated* (not truncated)
+        self.done = torch.zeros(capacity)   # 1.0 where the episode *terminated* (not truncated)
         self.n = 0
 
     def add(self, obs, act, rew, next_obs, terminated) -> None:
@@ -924,12 +996,14 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int):
         idx = torch.randint(0, self.n, (batch_size,))   # uniform with replacement, as SB3
-        return tuple(x.index_select(0, idx) for x in (self.obs, self.act, self.rew, self.next_obs, self.done))
+        arrays = (self.obs, self.act, self.rew, self.next_obs, self.done)
+        return tuple(x.index_select(0, idx) for x in arrays)
 
     def arrays(self) -> dict:
         """The first n transitions as numpy views (no copy)."""
         n = self.n
-        return {"obs": self.obs[:n].numpy(), "act": self.act[:n].numpy(), "rew": self.rew[:n].numpy(),
+        return {"obs": self.obs[:n].numpy(), "act": self.act[:n].numpy(),
+                "rew": self.rew[:n].numpy(),
                 "next_obs": self.next_obs[:n].numpy(), "done": self.done[:n].numpy()}
 
     def load(self, arrays: dict) -> None:
@@ -940,7 +1014,8 @@ class ReplayBuffer:
 
 
 def sac_evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
-    """Mean return and success rate of the deterministic policy (success: any step with info['success'])."""
+    """Mean return and success rate of the deterministic policy (success: info['success'] at some
+    step of the episode)."""
     returns, successes = [], []
     for _ in range(episodes):
         obs, _ = env.reset()
@@ -955,22 +1030,24 @@ def sac_evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
     return float(np.mean(returns)), float(np.mean(successes))
 
 
-def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None, eval_env=None,
-                eval_every: int = 10_000, eval_episodes: int = 10, state: dict | None = None,
-                checkpoint_every: int = 0, on_checkpoint=None, act_dim: int = None) -> dict:
+def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None,
+                eval_env=None, eval_every: int = 10_000, eval_episodes: int = 10,
+                state: dict | None = None, checkpoint_every: int = 0, on_checkpoint=None,
+                act_dim: int = None) -> dict:
     """Train SAC for `steps` environment steps in total and return its whole replay buffer.
 
     env: gym-style, reset() -> (obs, info), step(a) -> (obs, reward, terminated, truncated, info),
          float32 observations of the task's raw size, actions in [-1, 1]^act_dim.
     progress: optional callable(step, stats: dict), called about every 1000 steps.
-    eval_env: a second environment for the deterministic evaluations every `eval_every` steps.
-    state / checkpoint_every / on_checkpoint: resuming. Every `checkpoint_every` steps, at the next
-         episode boundary, `on_checkpoint(state)` receives the run's state (it holds numpy *views* of
-         the buffer: serialise it before returning). Passing that state back continues the run from
-         that boundary: an episode that was in progress when the process died is simply collected
-         anew. `steps` may grow between calls. The environment continues from its own state: if it
-         has get_rng_state()/set_rng_state(), that is saved and restored too, otherwise the resumed
-         run sees a different (equally distributed) stream of episodes.
+    eval_env: a second environment for the deterministic evaluations every `eval_every` steps
+         (0: none).
+    state / checkpoint_every / on_checkpoint: resuming. Every `checkpoint_every` steps (0: never),
+         at the next episode boundary, `on_checkpoint(state)` receives the run's state (it holds
+         numpy *views* of the buffer: serialise it before returning). Passing that state back
+         continues the run from that boundary: an episode that was in progress when the process
+         died is simply collected anew. `steps` may grow between calls. The environment continues
+         from its own state: if it has get_rng_state()/set_rng_state(), that is saved and restored
+         too, otherwise the resumed run sees a different (equally distributed) stream of episodes.
     Returns {observations (N, obs_dim) f32, actions (N, act_dim) f32, rewards (N,) f32,
              terminals (N,) bool, episode_ends (E,) int64 (exclusive ends, last == N),
              episode_returns (E,), episode_successes (E,) bool, curve [{step, return, success}],
@@ -984,7 +1061,8 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
     agent = SAC(obs_dim, act_dim, cfg, seed)
     buf = ReplayBuffer(steps, obs_dim, act_dim)
     rng = np.random.default_rng(seed)                  # the uniformly random warm-up actions
-    run = {"step": 0, "episode_ends": [], "episode_returns": [], "episode_successes": [], "curve": []}
+    run = {"step": 0, "episode_ends": [], "episode_returns": [], "episode_successes": [],
+           "curve": []}
     if state is not None:
         agent.load_state_dict(state["agent"])
         buf.load(state["buffer"])
@@ -994,11 +1072,14 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
             if e is not None and state.get(key) is not None and hasattr(e, "set_rng_state"):
                 e.set_rng_state(state[key])
 
+    def rng_state(e):
+        return e.get_rng_state() if hasattr(e, "get_rng_state") else None
+
     def snapshot() -> dict:
         return {**{k: (list(v) if isinstance(v, list) else v) for k, v in run.items()},
-                "agent": agent.state_dict(), "buffer": buf.arrays(), "np_rng": rng.bit_generator.state,
-                "env_rng": env.get_rng_state() if hasattr(env, "get_rng_state") else None,
-                "eval_env_rng": eval_env.get_rng_state() if hasattr(eval_env, "get_rng_state") else None}
+                "agent": agent.state_dict(), "buffer": buf.arrays(),
+                "np_rng": rng.bit_generator.state, "env_rng": rng_state(env),
+                "eval_env_rng": rng_state(eval_env)}
 
     t, last_ckpt = run["step"], run["step"]
     ep_ret, ep_success, losses = 0.0, False, None
@@ -1016,7 +1097,7 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
         ep_ret += rew
         ep_success |= bool(info.get("success", False))
         obs = next_obs
-        if terminated or truncated or t == steps:      # (a run's last episode may be cut at `steps`)
+        if terminated or truncated or t == steps:   # (the last episode may be cut at `steps`)
             run["episode_ends"].append(t)
             run["episode_returns"].append(ep_ret)
             run["episode_successes"].append(ep_success)
@@ -1025,18 +1106,19 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
         if t > cfg.learning_starts and t % cfg.update_every == 0:
             for _ in range(cfg.gradient_steps):
                 losses = agent.update(*buf.sample(cfg.batch_size))
-        if eval_env is not None and t % eval_every == 0:
+        if eval_env is not None and eval_every and t % eval_every == 0:
             ret, success = sac_evaluate(agent, eval_env, eval_episodes)
             run["curve"].append({"step": t, "return": ret, "success": success})
         if progress is not None and (t % 1000 == 0 or t == steps):
-            stats = {"episodes": len(run["episode_returns"]),
-                     "return": run["episode_returns"][-1] if run["episode_returns"] else float("nan")}
-            if losses is not None:
-                stats.update({k: v.item() for k, v in losses.items()})   # the only sync, every 1000 steps
+            returns = run["episode_returns"]
+            stats = {"episodes": len(returns), "return": returns[-1] if returns else float("nan")}
+            if losses is not None:   # the only synchronisation, every 1000 steps
+                stats.update({k: v.item() for k, v in losses.items()})
             progress(t, stats)
-        if on_checkpoint is not None and checkpoint_every and t - last_ckpt >= checkpoint_every \
-                and len(run["episode_ends"]) and run["episode_ends"][-1] == t and t < steps:
-            run["step"] = last_ckpt = t                   # a boundary, after this step's updates and evaluation
+        due = on_checkpoint is not None and checkpoint_every and t - last_ckpt >= checkpoint_every
+        at_boundary = len(run["episode_ends"]) and run["episode_ends"][-1] == t
+        if due and at_boundary and t < steps:
+            run["step"] = last_ckpt = t   # a boundary, after this step's updates and evaluation
             on_checkpoint(snapshot())
     run["step"] = t
     data = buf.arrays()
@@ -1048,16 +1130,20 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
             "curve": run["curve"], "state": snapshot(), "agent": agent}
 
 
-
-# `--preset` of `--policy sac`: the paper's networks and budgets, and a budget for a 2-core CPU (the
-# 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide ~160/s).
+# `--preset` of `--policy sac`: the paper's networks and budgets, and a budget for a 2-core CPU
+# (the 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide
+# ~160/s).
 SAC_PRESETS = {
-    "paper": {"metaworld": dict(hidden=256, steps=2_000_000), "dmcontrol": dict(hidden=1024, steps=1_000_000)},
-    # ~8 min per DMControl task on one core (~100 updates/s): the data spans random to a half-trained
-    # expert, clearly above random on most tasks (25K steps was not: walker-run's data mean 29, random 23);
-    # 100K steps (~23 min) gives 860 on cartpole-swingup
-    "small": {"metaworld": dict(hidden=256, steps=100_000), "dmcontrol": dict(hidden=256, steps=50_000)},
+    "paper": {"metaworld": dict(hidden=256, steps=2_000_000),
+              "dmcontrol": dict(hidden=1024, steps=1_000_000)},
+    # ~8 min per DMControl task on one core (~100 updates/s): the data spans random to a
+    # half-trained expert, clearly above random on most tasks (25K steps was not: walker-run's data
+    # mean 29, random 23); 100K steps (~23 min) gives 860 on cartpole-swingup
+    "small": {"metaworld": dict(hidden=256, steps=100_000),
+              "dmcontrol": dict(hidden=256, steps=50_000)},
 }
+# SACConfig fields that only change speed: a run may resume with other values of these
+SPEED_FIELDS = ("compile", "bf16", "threads")
 
 
 class RawObs:
@@ -1092,26 +1178,49 @@ def _tensors(x):
     return x.item() if isinstance(x, np.generic) else x
 
 
-def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str = "", preset: str = "small",
-                eval_every: int = 10_000, eval_episodes: int = 10, ckpt_every: int = 10_000,
-                compile: bool = True) -> tuple[dict, dict]:
-    """Train a SAC expert on `task` and return its whole replay buffer. Every `ckpt_every` steps (at an
-    episode boundary) the run's state goes to OUT/<domain>/.<task>.partial/, so a killed run resumes there."""
+def read_sac_state(state_file: Path, cfg: SACConfig, steps: int) -> dict:
+    """A killed run's SAC state, checked against this run's settings; any problem is one UserError
+    that names the resume folder to delete (never torch's advice to unpickle it with
+    weights_only=False, which could run code)."""
+    fresh = f"delete {state_file.parent} to start this task's SAC run afresh"
+    try:
+        state = torch.load(state_file, weights_only=True)
+        saved = state["agent"]["config"]
+        step = int(state["step"])
+    except Exception as e:   # truncated, foreign or from another version; torch raises many kinds
+        raise UserError(f"{state_file}: unreadable SAC resume state ({type(e).__name__}); {fresh}")
+    mine = asdict(cfg)
+    diff = [f"{k}={saved.get(k)!r}, now {v!r}" for k, v in mine.items()
+            if k not in SPEED_FIELDS and saved.get(k) != v]
+    if diff:
+        raise UserError(f"{state_file}: saved by a run with other settings ({'; '.join(diff)}); "
+                        f"resume with that run's --preset, or {fresh}")
+    if step > steps:
+        raise UserError(f"{state_file}: the saved run is at step {step}, past --steps {steps}; "
+                        f"give --steps {step} or more, or {fresh}")
+    return state
+
+
+def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str = "",
+                preset: str = "small", eval_every: int = 10_000, eval_episodes: int = 10,
+                ckpt_every: int = 10_000, compile: bool = True) -> tuple[dict, dict]:
+    """Train a SAC expert on `task` and return its whole replay buffer (`steps` None: the preset's
+    budget). Every `ckpt_every` steps (at an episode boundary; 0: never) the run's state goes to
+    OUT/<domain>/.<task>.partial/, so a killed run resumes there. `eval_every` 0: no evaluations."""
     spec = task_spec(task)
     p = SAC_PRESETS[preset][spec.domain]
-    cfg = (SACConfig.metaworld if spec.domain == "metaworld" else SACConfig.dmcontrol)(hidden=p["hidden"],
-                                                                                      compile=compile)
-    steps = steps or p["steps"]
+    make_cfg = SACConfig.metaworld if spec.domain == "metaworld" else SACConfig.dmcontrol
+    cfg = make_cfg(hidden=p["hidden"], compile=compile)
+    steps = p["steps"] if steps is None else steps
     state_file = Path(out) / spec.domain / f".{spec.name}.partial" / "sac_state.pt"
     state = None
     if state_file.exists():
-        state = torch.load(state_file, weights_only=True)
+        state = read_sac_state(state_file, cfg, steps)
         print(f"{label}: resuming SAC at step {state['step']}", file=sys.stderr)
 
     def on_checkpoint(s):
         state_file.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(_tensors(s), state_file.with_suffix(".tmp"))
-        os.replace(state_file.with_suffix(".tmp"), state_file)
+        atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
 
     prog, t0 = Progress(steps, label), time.time()
     start = state["step"] if state else 0
@@ -1121,32 +1230,38 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
                       eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
                       on_checkpoint=on_checkpoint, act_dim=spec.act_dim)
     wall = time.time() - t0
-    updates = max(steps - max(start, cfg.learning_starts), 0) // cfg.update_every * cfg.gradient_steps
+    phases = max(steps - max(start, cfg.learning_starts), 0) // cfg.update_every
+    updates = phases * cfg.gradient_steps
     data = {k: res[k] for k in ("observations", "actions", "rewards", "episode_ends")}
     if spec.domain == "metaworld":
         data["success_rate"] = float(res["episode_successes"].mean())
-    info = {"collector": "sac", "preset": preset, "steps": steps, "sac": asdict(cfg), "eval_curve": res["curve"],
-            "updates": updates, "updates_per_s_incl_env": round(updates / wall, 1)}
+    info = {"collector": "sac", "preset": preset, "steps": steps, "sac": asdict(cfg),
+            "eval_curve": res["curve"], "updates": updates,
+            "updates_per_s_incl_env": round(updates / wall, 1)}
     return data, info
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Import of the authors' released datasets
 
 def _read_arrays(f: Path, allow_pickle: bool):
-    if f.suffix == ".pkl":
-        if not allow_pickle:
-            raise UserError(f"{f}: a .pkl file can run code when it is loaded; pass --allow-pickle "
-                            "only if you trust its source")
-        import pickle
-        with open(f, "rb") as fh:
-            return pickle.load(fh)
-    if f.suffix in (".hdf5", ".h5"):
-        import h5py
-        with h5py.File(f, "r") as h:
-            return {k: h[k][()] for k in h.keys()}
-    with np.load(f, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    if f.suffix == ".pkl" and not allow_pickle:
+        raise UserError(f"{f}: a .pkl file can run code when it is loaded; pass --allow-pickle "
+                        "only if you trust its source")
+    try:
+        if f.suffix == ".pkl":
+            import pickle
+            with open(f, "rb") as fh:
+                return pickle.load(fh)
+        if f.suffix in (".hdf5", ".h5"):
+            import h5py
+            with h5py.File(f, "r") as h:
+                return {k: h[k][()] for k in h.keys()}
+        with np.load(f, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:   # numpy, zipfile, h5py and pickle each raise their own kinds
+        raise UserError(f"{f}: unreadable ({type(e).__name__}): a truncated download or not a "
+                        f"{f.suffix} file; fetch it again from the authors' release")
 
 
 def _pick(d: dict, f: Path, *names):
@@ -1157,9 +1272,10 @@ def _pick(d: dict, f: Path, *names):
 
 
 def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
-    """Convert the authors' layouts into ours: a folder of per-trajectory files (`states`, `actions`,
-    `rewards`, `dones`) named after its task, or one file per task holding a flat replay buffer
-    (`observations`, `next_observations`, `actions`, `rewards`, `dones`), named like `cartpole_balance.npz`."""
+    """Convert the authors' layouts into ours: a folder of per-trajectory files (`states`,
+    `actions`, `rewards`, `dones`) named after its task, or one file per task holding a flat replay
+    buffer (`observations`, `next_observations`, `actions`, `rewards`, `dones`), named like
+    `cartpole_balance.npz`."""
     src = Path(src)
     if not src.exists():
         raise UserError(f"{src}: no such file or folder to import")
@@ -1183,11 +1299,12 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
         spec = task_spec(task)
         obs = np.concatenate([p[0] for p in parts]).astype(np.float32)
         if obs.ndim != 2 or obs.shape[1] not in (spec.obs_dim, STATE_DIM):
-            raise UserError(f"{task}: observations of shape {obs.shape}, expected (N, {spec.obs_dim}) or "
-                            f"(N, {STATE_DIM})")
+            raise UserError(f"{task}: observations of shape {obs.shape}, expected "
+                            f"(N, {spec.obs_dim}) or (N, {STATE_DIM})")
         if obs.shape[1] == STATE_DIM:   # already unified: keep the task's own dims
             obs = obs[:, spec.index]
-        act = np.concatenate([p[1].reshape(len(p[1]), -1)[:, : spec.act_dim] for p in parts]).astype(np.float32)
+        act = [p[1].reshape(len(p[1]), -1)[:, : spec.act_dim] for p in parts]
+        act = np.concatenate(act).astype(np.float32)
         rew = np.concatenate([p[2].reshape(-1) for p in parts]).astype(np.float32)
         ends, offset = [], 0
         for o, _, _, dones, flat in parts:
@@ -1199,8 +1316,8 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
             elif n % spec.max_steps == 0:             # time-limit ends are often not marked as done
                 e = list(range(spec.max_steps, n + 1, spec.max_steps))
             else:
-                raise UserError(f"{task}: no episode ends (dones) and {n} transitions are not whole "
-                                f"{spec.max_steps}-step episodes")
+                raise UserError(f"{task}: no episode ends (dones) and {n} transitions are not "
+                                f"whole {spec.max_steps}-step episodes")
             if e[-1] != n:
                 e.append(n)
             ends += [offset + x for x in e]
@@ -1214,13 +1331,15 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
     return written
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
+# The command line
 
 def summary_table(out: Path, tasks: list[str]) -> str:
     """A Markdown table of the datasets' statistics (from meta.json), with the paper's random-policy
     return and the score normalized by the paper's constants for DMControl."""
-    rows = ["| task | episodes | transitions | return mean | return max | success rate | paper random "
-            "return | normalized (paper constants) |", "|---|---|---|---|---|---|---|---|"]
+    rows = ["| task | episodes | transitions | return mean | return max | success rate | "
+            "paper random return | normalized (paper constants) |",
+            "|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         spec = task_spec(t)
         p = Path(out) / spec.domain / spec.name / "meta.json"
@@ -1237,48 +1356,104 @@ def summary_table(out: Path, tasks: list[str]) -> str:
     return "\n".join(rows)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--suite", help=f"one of {', '.join(SUITES)}, or several joined with '+'")
-    p.add_argument("--tasks", help="comma-separated task names, e.g. hammer-v3,cheetah-run")
-    p.add_argument("--policy", choices=["sac", "scripted", "random"], default="scripted")
-    p.add_argument("--episodes", type=int, default=100, help="episodes per task (scripted, random)")
-    p.add_argument("--steps", type=int, default=None, help="environment steps per task (sac; default: --preset's)")
+def check_args(args) -> None:
+    """Refuse flag values that make no run, before any work (0 means never where --help says so)."""
+    lowest = {"--episodes": (args.episodes, 1, ""), "--steps": (args.steps, 1, ""),
+              "--eval-episodes": (args.eval_episodes, 1, " (--eval-every 0 skips evaluation)"),
+              "--eval-every": (args.eval_every, 0, " (0: never)"),
+              "--ckpt-every": (args.ckpt_every, 0, " (0: never)"), "--seed": (args.seed, 0, "")}
+    for flag, (value, low, hint) in lowest.items():
+        if value is not None and value < low:
+            raise UserError(f"{flag} must be at least {low}, got {value}{hint}")
+    if args.seed >= 2**31:   # dm_control seeds its tasks' RandomState with seed + i
+        raise UserError(f"--seed must be below 2**31, got {args.seed}")
+    for flag, value in (("--noise-start", args.noise_start), ("--noise-end", args.noise_end),
+                        ("--noise-frac", args.noise_frac)):
+        if not 0 <= value <= 1:   # (NaN fails this too)
+            raise UserError(f"{flag} must be in [0, 1], got {value}")
+
+
+def check_writable(out: Path, folders) -> None:
+    """Fail before any collection work where the datasets could not be written: a file in the way
+    of a folder, or no write permission (a read-only folder or file system)."""
+    for folder in folders:
+        existing = next(p for p in (folder, *folder.parents) if p.exists())
+        name = f"--out {out}" if existing == out else f"--out {out}: {existing}"
+        if not existing.is_dir():
+            raise UserError(f"{name} is a file, not a folder")
+        if not os.access(existing, os.W_OK | os.X_OK):
+            raise UserError(f"{name} is not writable (a read-only folder or file system); "
+                            "choose another --out")
+
+
+def make_parser() -> ArgumentParser:
+    p = ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
+    p.add_argument("--suite", help=f"one of {', '.join(SUITES)}, or several joined with '+' "
+                   "(give this or --tasks)")
+    p.add_argument("--tasks", help="comma-separated task names, e.g. hammer-v3,cheetah-run "
+                   "(give this or --suite)")
+    p.add_argument("--policy", choices=["sac", "scripted", "random"], default="scripted",
+                   help="the collector: SAC's replay buffer (the paper's), Meta-World's scripted "
+                   "experts, or uniform random actions")
     p.add_argument("--preset", choices=list(SAC_PRESETS), default="small",
-                   help="sac: 'paper' (256/1024-wide networks, 2M/1M steps) or 'small' (256 wide; 50K steps on DMControl)")
-    p.add_argument("--eval-every", type=int, default=10_000, help="sac: evaluate the agent every N steps")
+                   help="as in the other stages: data goes to data/<preset>; for sac also the "
+                   "networks and budget: 'paper' (256/1024 wide, 2M/1M steps on Meta-World/"
+                   "DMControl) or 'small' (256 wide, 100K/50K steps)")
+    p.add_argument("--out", help="dataset root: writes OUT/<domain>/<task>/ (default: "
+                   "data/<preset>)")
+    p.add_argument("--episodes", type=int, default=100,
+                   help="scripted, random: episodes per task")
+    p.add_argument("--steps", type=int, help="sac: environment steps per task (default: the "
+                   "preset's)")
+    p.add_argument("--eval-every", type=int, default=10_000,
+                   help="sac: evaluate the agent every N steps (0: never)")
     p.add_argument("--eval-episodes", type=int, default=10, help="sac: episodes per evaluation")
-    p.add_argument("--ckpt-every", type=int, default=10_000, help="sac: save the run's state every N steps")
+    p.add_argument("--ckpt-every", type=int, default=10_000,
+                   help="sac: save the run's resume state every N steps (0: never)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="sac: torch.compile the update (~1 min once; about 2x faster after)")
-    p.add_argument("--noise-start", type=float, default=1.0, help="scripted: random-action rate, first episode")
-    p.add_argument("--noise-end", type=float, default=0.0, help="scripted: random-action rate after the fall")
+    p.add_argument("--noise-start", type=float, default=1.0,
+                   help="scripted: random-action rate of the first episode")
+    p.add_argument("--noise-end", type=float, default=0.0,
+                   help="scripted: random-action rate after the fall")
     p.add_argument("--noise-frac", type=float, default=0.25,
-                   help="scripted: fraction of the episodes over which the rate falls (1: all of them)")
-    p.add_argument("--out", default="data", help="dataset root: writes OUT/<domain>/<task>/")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--import", dest="import_path", help="convert the authors' released data at this path")
-    p.add_argument("--allow-pickle", action="store_true", help="import .pkl files (they can run code)")
-    p.add_argument("--check", action="store_true", help="validate every dataset under --out (sha256, shapes, "
-                   "values) and print their table")
-    args = p.parse_args(argv)
-    out = Path(args.out)
+                   help="scripted: fraction of the episodes over which the rate falls (1: all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the environments and collectors")
+    p.add_argument("--import", dest="import_path", metavar="PATH",
+                   help="convert the authors' released data at PATH instead of collecting")
+    p.add_argument("--allow-pickle", action="store_true",
+                   help="--import: read .pkl files too (they can run code)")
+    p.add_argument("--check", action="store_true", help="validate every dataset under --out "
+                   "(sha256, shapes, values) and print their table instead of collecting")
+    return p
+
+
+def main(argv=None):
+    args = make_parser().parse_args(argv)
+    out = Path(args.out or f"data/{args.preset}")
+    check_args(args)
     if args.check:
-        folders = sorted(m.parent for m in out.glob("*/*/meta.json"))
+        # a `.<task>.tmp-<pid>` folder is a dataset still being written (or a killed run's): skip
+        folders = sorted(m.parent for m in out.glob("*/*/meta.json")
+                         if not m.parent.name.startswith("."))
         if not folders:
             raise UserError(f"{out}: no datasets found (expected {out}/<domain>/<task>/meta.json)")
         print(summary_table(out, [load_dataset(f).spec.name for f in folders]))
         return
     if args.import_path:
+        check_writable(out, [out])
         import_datasets(args.import_path, out, args.allow_pickle)
         return
     tasks = resolve_tasks(args.suite, args.tasks)
     if args.policy == "scripted":
         bad = [t for t in tasks if domain_of(t) != "metaworld"]
         if bad:
-            raise UserError(f"--policy scripted has experts for Meta-World only, not {', '.join(bad)}")
-    for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs; another live collector's are kept
-        if not pid_alive(int(d.name.rsplit("-", 1)[1])):
+            raise UserError(f"--policy scripted has experts for Meta-World only, not "
+                            f"{', '.join(bad)}")
+    check_writable(out, sorted({out / domain_of(t) for t in tasks}))
+    for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs; a live collector's are kept
+        pid = d.name.rsplit("-", 1)[1]
+        if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
     for i, task in enumerate(tasks):
         if is_complete(out, task):
@@ -1288,8 +1463,9 @@ def main(argv=None):
         label = f"[{i + 1}/{len(tasks)}] {task}"
         t0 = time.time()
         if args.policy == "sac":
-            data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset, args.eval_every,
-                                     args.eval_episodes, args.ckpt_every, args.compile)
+            data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset,
+                                     args.eval_every, args.eval_episodes, args.ckpt_every,
+                                     args.compile)
         else:
             prog = Progress(args.episodes * spec.max_steps, label)
             if args.policy == "random":
@@ -1301,7 +1477,8 @@ def main(argv=None):
         if "success_rate" in data:
             info["success_rate"] = data.pop("success_rate")
         write_dataset(out, task, data, info)
-        shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)  # SAC's resume state
+        # the dataset is complete: SAC's resume state has served
+        shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)
     print(summary_table(out, tasks))
 
 

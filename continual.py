@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -33,77 +32,90 @@ import collect
 import finetune
 import model as M
 import pretrain
+from pretrain import flag
 
-METHODS = ["l2m", "l2m-oracle", "l2p-pt", "l2p-pret", "l2p-pv2", "ewc", "l2", "ft", "ft-head", "ft-last+head"]
+METHODS = ["l2m", "l2m-oracle", "l2p-pt", "l2p-pret", "l2p-pv2", "ewc", "l2", "ft", "ft-head",
+           "ft-last+head"]
 QUERY_LAYERS = ("embedding", "first", "middle", "last")
 
 
 @dataclass
 class ContinualConfig:
     """The paper's settings (appendix 'Continual Fine-Tuning'); PRESETS and flags override them."""
-    steps: int = 100_000          # updates per task
-    batch_size: int = 256
-    lr: float | None = None       # None: l2m 5e-5 on CW10 / 1e-4 on DMC6, L2P 1e-3, the rest 1e-4; x lr_scale
-    lr_scale: float = 1.0         # multiplies those defaults; preset small: 10, for its few updates
-    eval_every: int = 50_000      # every task of the sequence, every 50K updates
-    eval_episodes: int = 10
-    pool_size: int | None = None  # None: 30 for L2M, 100 for L2P
-    lora_rank: int = 8
-    query_token: str = "state"    # state, action, reward, rtg, state+action, state+rtg
-    query_layer: str = "embedding"  # embedding, first, middle, last (block)
-    query_history: int = 5        # timesteps of the context the query averages over
-    modulator: str = "lora"       # L2M modulators: lora or ia3
-    ewc_lambda: float = 1e4       # the penalty's weight for ewc and l2
-    fisher_batches: int = 50      # minibatches whose squared gradients estimate EWC's Fisher
-    identity_keys: int = 0        # L2M: extra keys meaning 'no modulation', trained on the pre-training
-                                  # data first (the paper's task-agnostic retention: 100)
-    identity_steps: int | None = None  # updates training them on the pre-training data (None: steps)
-    bf16: bool = True
-    seed: int = 0
+    steps: int = flag(100_000, "updates per task", low=1)
+    batch_size: int = flag(256, "sequences per update", low=1)
+    lr: float | None = flag(None, "learning rate (default: L2M 5e-5 on CW10 and 1e-4 on DMC6, L2P 1e-3, "
+                                  "the rest 1e-4, as the appendix; times --lr-scale)", low=0.0)
+    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the small "
+                                "preset's few updates need a larger step)", low=0.0)
+    eval_every: int = flag(50_000, "evaluate every task of the sequence every N updates (0: at the end "
+                                   "of each task only)", low=0)
+    eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
+    pool_size: int | None = flag(None, "keys in the pool (default: 30 for L2M, 100 for L2P)", low=1)
+    lora_rank: int = flag(8, "rank of L2M's LoRA modulators", low=1)
+    query_token: str = flag("state", "the tokens the query averages (eq. 2): state, action, reward, "
+                                     "rtg, or several joined with '+'")
+    query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the output "
+                                         "of the first, middle or last block")
+    query_history: int = flag(5, "timesteps of the context the query averages over", low=1)
+    query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
+                                      "authors'; --no-query-timestep: the states alone)")
+    modulator: str = flag("lora", "L2M's modulators: lora, or ia3 (appendix 'Alternative Modulators')")
+    ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 (appendix 'EWC Hyper-Parameter "
+                                  "Search')", low=0.0)
+    fisher_batches: int = flag(10, "minibatches whose squared gradients estimate EWC's Fisher (the "
+                                   "authors' 10)", low=1)
+    identity_keys: int = flag(0, "L2M: extra keys meaning 'no modulation', trained on the pre-training "
+                                 "data first (section 3.3's task-agnostic retention: 100)", low=0)
+    identity_steps: int | None = flag(None, "updates training the identity keys (default: --steps)",
+                                      low=1)
+    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
+    seed: int = flag(0, "seeds the pool, the data sampling and evaluation", low=0)
 
 
 PRESETS = {
-    "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4, identity_steps=20),
-    # ~7 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations of the
-    # whole sequence ~15 s): 0.02% of the paper's samples per task, so 10x the paper's learning rates
-    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10, identity_steps=150,
-                  lr_scale=10.0),
+    "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
+                 identity_steps=20),
+    # ~7 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations
+    # of the whole sequence ~15 s): 0.02% of the paper's samples per task, so 10x its learning rates
+    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10,
+                  identity_steps=150, lr_scale=10.0),
     "paper": dict(),
 }
 
 
-def default_lr(method: str, tasks: list[str]) -> float:
-    if method in ("l2m", "l2m-oracle"):  # appendix: 5e-5 on CW10, 1e-4 on DMC6
-        return 5e-5 if all(collect.domain_of(t) == "metaworld" for t in tasks) else 1e-4
-    return 1e-3 if method.startswith("l2p") else 1e-4
-
-
 class Anchor(nn.Module):
-    """EWC (Kirkpatrick et al. 2017) and L2: lambda / 2 * sum_i F_i (theta_i - theta*_i)^2 over the model's
-    parameters, theta* the parameters after the previous task. EWC's F is the diagonal Fisher, estimated
-    as the mean squared gradient on the previous task's data and summed over the tasks so far; L2 takes
-    F = 1. Buffers, so checkpoints keep them."""
+    """EWC (Kirkpatrick et al. 2017) and L2 as a method: its aux loss is the penalty
+    lambda * sum_i F_i (theta_i - theta*_i)^2 over the trainable parameters, theta* the parameters after
+    the previous task. EWC's F is the diagonal Fisher of the previous task (the mean squared gradient
+    on its data); L2 takes F = 1. As the authors' code (the paper is silent): only the last task's
+    Fisher and anchor are kept, and lambda multiplies F without a 1/2. Buffers: checkpoints keep them."""
 
     def __init__(self, net: M.MDDT, lam: float, fisher: bool):
         super().__init__()
-        self.lam, self.use_fisher, self.names = lam, fisher, [k for k, p in net.named_parameters() if p.requires_grad]
+        self.lam, self.use_fisher = lam, fisher
+        self.names = [k for k, p in net.named_parameters() if p.requires_grad]
         for i, k in enumerate(self.names):
             p = net.get_parameter(k)
             self.register_buffer(f"anchor{i}", p.detach().clone())
             self.register_buffer(f"fisher{i}", torch.zeros_like(p))
         self.register_buffer("active", torch.zeros(()))  # 0 until the first task is consolidated
 
-    def penalty(self, net: M.MDDT) -> torch.Tensor:
-        total = 0.0
-        for i, k in enumerate(self.names):
-            total = total + (getattr(self, f"fisher{i}") * (net.get_parameter(k) - getattr(self, f"anchor{i}")) ** 2).sum()
-        return self.active * self.lam / 2 * total
+    def forward(self, model, batch, task=None):
+        """-> ({}, aux): no inputs for the model; aux['loss'] the penalty, while training."""
+        if not self.training:
+            return {}, {}
+        penalty = sum((getattr(self, f"fisher{i}") * (model.get_parameter(k)
+                       - getattr(self, f"anchor{i}")) ** 2).sum() for i, k in enumerate(self.names))
+        return {}, {"loss": self.active * self.lam * penalty}
 
-    def consolidate(self, net: M.MDDT, dataset, batches: int, batch_size: int, device, rng) -> None:
-        """End of a task: add this task's Fisher, move the anchor to the current parameters."""
+    def consolidate(self, net: M.MDDT, dataset, batches: int, batch_size: int, device, seed) -> None:
+        """End of a task: this task's Fisher replaces the last one, the anchor moves to the current
+        parameters. `seed` fixes the Fisher's batches (and dropout), so a resumed run is exact."""
         if self.use_fisher:
-            was_training = net.training
-            net.eval()  # the Fisher of the deterministic model, without dropout
+            rng = np.random.default_rng(seed)
+            torch.manual_seed(seed)
+            net.train()  # as the authors: the Fisher of the training model, dropout on
             fisher = [torch.zeros_like(net.get_parameter(k)) for k in self.names]
             for _ in range(batches):
                 mb = pretrain.to_tensors(dataset.sample(batch_size, net.cfg.context, rng), device)
@@ -112,9 +124,8 @@ class Anchor(nn.Module):
                 for f, k in zip(fisher, self.names):
                     f += net.get_parameter(k).grad.detach() ** 2 / batches
             net.zero_grad(set_to_none=True)
-            net.train(was_training)
             for i, f in enumerate(fisher):
-                getattr(self, f"fisher{i}").add_(f)
+                getattr(self, f"fisher{i}").copy_(f)
         else:
             for i in range(len(self.names)):
                 getattr(self, f"fisher{i}").fill_(1.0)
@@ -129,150 +140,152 @@ def forgetting(matrix: np.ndarray) -> np.ndarray:
     return np.diag(matrix) - matrix[-1]
 
 
-def score(ev: dict, task: str) -> float:
-    """The paper's per-task measure: success rate on Meta-World, normalized score on DMControl."""
-    r = ev["tasks"][task]
-    return r["success_rate"] if "success_rate" in r else r["normalized_score"]
-
-
 def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], identity: int = 0):
-    """Freeze what the method keeps frozen and attach its parameters: a pool as `net.peft`, or the EWC/L2
-    anchor as `net.anchor` (buffers only). Returns the callables train() takes: forward_kwargs,
-    extra_loss and act_kwargs."""
+    """Freeze what the method keeps frozen and attach its module: a pool as `net.peft`, the EWC/L2
+    anchor as `net.anchor`. Returns the method for train() (None for ft, ft-head, ft-last+head)."""
     if method in ("ft", "ft-head", "ft-last+head", "ewc", "l2"):
-        finetune.prepare("ft" if method in ("ewc", "l2") else method, net, finetune.FinetuneConfig())
+        finetune.freeze("ft" if method in ("ewc", "l2") else method, net)
         if method in ("ewc", "l2"):
             net.anchor = Anchor(net, cfg.ewc_lambda, fisher=method == "ewc")
-            return None, (lambda raw, mb, pred: raw.anchor.penalty(raw)), None
-        return None, None, None
+            return net.anchor
+        return None
     net.requires_grad_(False)
     layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2), "last": net.cfg.n_layer}
-    query = dict(token=cfg.query_token, layer=layer[cfg.query_layer], history=cfg.query_history)
-    if method.startswith("l2p"):
-        net.peft = M.METHODS[method](net.cfg, size=cfg.pool_size or 100, **query)
-    else:
-        net.peft = M.ModulationPool(net.cfg, size=len(tasks) if method == "l2m-oracle" else cfg.pool_size or 30,
-                                    kind=cfg.modulator, rank=cfg.lora_rank, oracle=method == "l2m-oracle",
-                                    n_identity=identity, **query)
-    pool, state = net.peft, {}
-
-    def forward_kwargs(mb, among=None):
-        task = torch.full((len(mb["states"]),), state["task"], device=mb["states"].device)
-        kw, state["aux"] = (pool(net, mb, task) if among is None else pool(net, mb, task, among=among))
-        if "idx" in state["aux"] and pool.training:
-            pool.update_counts(state["aux"]["idx"])
-        return kw
-
-    def act_kwargs(inputs, task_index=None):
-        return pool(net, inputs, task_index)[0]
-
-    extra = lambda raw, mb, pred: state["aux"].get("loss", torch.zeros((), device=pred.device))
-    forward_kwargs.state = state
-    return forward_kwargs, extra, act_kwargs
+    query = dict(token=cfg.query_token, layer=layer[cfg.query_layer], history=cfg.query_history,
+                 query_time=cfg.query_timestep)
+    try:
+        if method.startswith("l2p"):
+            net.peft = M.METHODS[method](net.cfg, size=cfg.pool_size or 100, **query)
+        else:
+            oracle = method == "l2m-oracle"
+            net.peft = M.ModulationPool(net.cfg, size=len(tasks) if oracle else cfg.pool_size or 30,
+                                        kind=cfg.modulator, rank=cfg.lora_rank, oracle=oracle,
+                                        n_identity=identity, **query)
+    except ValueError as e:
+        raise collect.UserError(f"--query-token / --query-layer / --modulator: {e}")
+    return net.peft
 
 
-def optimizer(net: M.MDDT, lr: float):
-    """A fresh AdamW per task. Pools train without weight decay: the modulators and prompts of earlier tasks
-    get zero gradients while unselected, and decoupled weight decay would still shrink them every step,
-    forgetting by the optimizer rather than by the method."""
-    return net.configure_optimizer(0.0 if getattr(net, "peft", None) is not None else 0.01, lr)
+def among_identity(pool):
+    """The pool as a method that selects among its identity keys only: training them on the
+    pre-training data teaches them where its states lie (section 3.3)."""
+    method = lambda model, batch, task: pool(model, batch, task, among="identity")
+    method.update_counts = pool.update_counts
+    return method
 
 
-def train_config(cfg: ContinualConfig, lr: float, out: Path, steps: int, data: str, eval_tasks: int) -> pretrain.TrainConfig:
-    return pretrain.TrainConfig(
-        suite=None, tasks="-", data=data, out=str(out), steps=steps, batch_size=cfg.batch_size, lr=lr, min_lr=lr,
-        warmup_steps=0, eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes if eval_tasks else 0,
-        log_every=max(1, min(100, steps // 20)), ckpt_every=max(1, min(10_000, steps)), bf16=cfg.bf16,
-        seed=cfg.seed, model_size="custom")
+def save_state(net, path: Path) -> None:
+    collect.atomic_write(path, lambda tmp: torch.save(net.state_dict(), tmp))
 
 
 def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
-        eval_pretrain: bool = False) -> dict:
+        eval_pretrain: bool = False, changed: dict | None = None, preset: str | None = None) -> dict:
+    """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's dict.
+    A finished run of the same settings is returned as it is; a killed one resumes."""
     t0 = time.time()
-    if (out / "results.json").exists():  # finished before: keep it unless it lacks what is asked now
-        done = json.loads((out / "results.json").read_text())
-        if not eval_pretrain or "pretrain_after" in done:
-            print(f"{method}: complete in {out}, skipped", file=sys.stderr)
-            return done
-    datasets = pretrain.load_datasets(tasks, data)
+    # 1) inputs: the sequence's datasets, the base model, the pre-training data if needed
+    datasets = pretrain.load_datasets(tasks, data, preset=preset)
     net = pretrain.load_pretrained(pretrained)
     for t in tasks:
         finetune.check_task_fits(net, t)
-    pre_tasks = pretrain.read_checkpoint(pretrained)["config"]["tasks"] if eval_pretrain else []
-    pre_data = pretrain.load_datasets(pre_tasks, data) if pre_tasks else {}
-    out.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be good
-    results = {"method": method, "tasks": tasks, "config": dataclasses.asdict(cfg), "pretrained": pretrained}
+    identity = cfg.identity_keys if method == "l2m" else 0
+    pre_tasks = collect.read_checkpoint(pretrained)["config"]["tasks"] if eval_pretrain or identity else []
+    pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
+    # 2) the run's identity: reuse a finished run of it, continue a killed one, refuse any other
+    record = {"stage": "continual", "method": method, "tasks": tasks, "settings": dataclasses.asdict(cfg),
+              "changed": changed or {}, "pretrained": {"path": str(pretrained),
+                                                       "sha256": collect.sha256(pretrained)},
+              "data": finetune.data_fingerprint({**datasets, **(pre_data if identity else {})})}
+    if finetune.finished(out, record):
+        done = collect.read_json(out / "results.json")
+        if not eval_pretrain or "pretrain_after" in done:
+            print(f"{method}: complete in {out}, skipped", file=sys.stderr)
+            return done
+    torch.manual_seed(cfg.seed)  # the pool's keys and modulators: the same seed, the same run
+    learner = prepare(method, net, cfg, tasks, identity)
+    out.mkdir(parents=True, exist_ok=True)
+    collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
+                                             "model": dataclasses.asdict(net.cfg)})
+    results = {"method": method, "tasks": tasks}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))
-    if eval_pretrain:  # the base model on its own pre-training tasks, before any fine-tuning: the same for every
-        # method, so it is scored once per checkpoint and setting, beside the methods' folders
-        key = dict(pretrained_sha256=collect.sha256(pretrained), episodes=cfg.eval_episodes, seed=cfg.seed, bf16=bf16)
+    if eval_pretrain:  # the base model on its own pre-training tasks, before any fine-tuning: the same
+        # for every method, so it is scored once per checkpoint and setting, beside the methods' folders
+        key = dict(pretrained_sha256=record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
+                   seed=cfg.seed, bf16=bf16)
         path = out.parent / "pretrain_before.json"
-        if not path.exists() or json.loads(path.read_text()).get("key") != key:
-            ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000,
-                                   device, bf16, label="pre-training tasks, before")
-            pretrain._write_json(path, dict(ev, key=key))
-        results["pretrain_before"] = json.loads(path.read_text())["aggregate"]
-    identity = cfg.identity_keys if method == "l2m" else 0
-    forward_kwargs, extra_loss, act_kwargs = prepare(method, net, cfg, tasks, identity)
-    lr = cfg.lr or default_lr(method, tasks) * cfg.lr_scale
+        if not path.exists() or collect.read_json(path).get("key") != key:
+            ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes,
+                                   cfg.seed + 20_000, device, bf16, label="pre-training tasks, before")
+            collect.write_json(path, dict(ev, key=key))
+        results["pretrain_before"] = collect.read_json(path)["aggregate"]
+    lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
     trainable, total = M.trainable_params(net)
-    print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters train, lr {lr:g}",
-          file=sys.stderr)
-    if identity:  # task-agnostic retention: the identity keys learn where the pre-training states lie
+    print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters train, "
+          f"lr {lr:g} -> {out}", file=sys.stderr)
+    # 3) task-agnostic retention: the identity keys learn where the pre-training states lie
+    if identity:
         sub = out / "00-identity-keys"
         if not (sub / "state.pt").exists():
-            forward_kwargs.state["task"] = 0
-            pretrain.train(net, pre_data, train_config(cfg, lr, sub, cfg.identity_steps or cfg.steps, data, 0),
-                           optimizer=optimizer(net, lr), forward_kwargs=lambda mb: forward_kwargs(mb, among="identity"), extra_loss=extra_loss,
+            loop = finetune.loop_config(cfg, lr, cfg.identity_steps or cfg.steps, evaluate=False)
+            pretrain.train(net, among_identity(learner), pre_data, loop, sub,
                            resume=(sub / "ckpt.pt").exists())
-            torch.save(net.state_dict(), sub / "state.pt")
+            save_state(net, sub / "state.pt")
         net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-    matrix, rng = [], np.random.default_rng(cfg.seed)
+    # 4) the sequence: train on task i, evaluate every task, end the task (counts, Fisher), keep state
+    matrix, t_seq, trained = [], time.time(), 0
     for i, task in enumerate(tasks):
         sub = out / f"{i + 1:02d}-{task}"
-        done = sub / "done.json"
-        if not done.exists():
-            if forward_kwargs is not None:
-                forward_kwargs.state["task"] = i
-            ev = pretrain.train(net, {task: datasets[task]}, train_config(cfg, lr, sub, cfg.steps, data, len(tasks)),
-                                optimizer=optimizer(net, lr), forward_kwargs=forward_kwargs, extra_loss=extra_loss,
-                                eval_tasks=tasks, eval_targets=datasets, act_kwargs=act_kwargs,
-                                resume=(sub / "ckpt.pt").exists())
-            # end of task i: freeze the pool's selection counts, consolidate EWC / L2
-            if getattr(net, "peft", None) is not None and hasattr(net.peft, "freeze_counts"):
-                net.peft.freeze_counts()
-            if getattr(net, "anchor", None) is not None:
-                net.anchor.consolidate(net, datasets[task], cfg.fisher_batches, cfg.batch_size, device, rng)
-            torch.save(net.state_dict(), sub / "state.pt")
-            pretrain._write_json(done, {"row": [score(ev, t) for t in tasks], "eval": ev})
-        else:
-            net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-        matrix.append(json.loads(done.read_text())["row"])
-        print(f"after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1]), file=sys.stderr)
-    m = np.array(matrix)
-    last = json.loads((out / f"{len(tasks):02d}-{tasks[-1]}" / "done.json").read_text())["eval"]
-    results.update(matrix=matrix, final=float(m[-1].mean()), forgetting=dict(zip(tasks, forgetting(m).tolist())),
-                   mean_forgetting=float(forgetting(m).mean()), mean_return=last["aggregate"]["mean_return"],
-                   trainable_params=trainable, trainable_fraction=trainable / total)
-    if eval_pretrain:
-        ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000, device,
-                               bf16, act_kwargs=act_kwargs, label="pre-training tasks, after")
+        if not (sub / "done.json").exists():
+            loop = finetune.loop_config(cfg, lr, cfg.steps)
+            ev = pretrain.train(net, learner, {task: datasets[task]}, loop, sub, eval_tasks=tasks,
+                                eval_targets=datasets, resume=(sub / "ckpt.pt").exists())
+            if hasattr(learner, "freeze_counts"):  # eq. 3 penalises this task's keys from now on
+                learner.freeze_counts()
+            if isinstance(learner, Anchor):
+                learner.consolidate(net, datasets[task], cfg.fisher_batches, cfg.batch_size, device,
+                                    seed=cfg.seed * 1000 + i)
+            save_state(net, sub / "state.pt")
+            collect.write_json(sub / "done.json", {"row": [collect.task_score(ev["tasks"][t])
+                                                           for t in tasks], "eval": ev})
+            trained += 1
+        elif i == len(tasks) - 1 or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists():
+            net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))  # the last finished
+        matrix.append(collect.read_json(sub / "done.json")["row"])
+        eta = (time.time() - t_seq) / trained * (len(tasks) - i - 1) if trained else None
+        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
+              + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
+              file=sys.stderr)
+    # 5) the paper's metrics: final average, forgetting; the pre-training tasks after
+    m = np.array(matrix, float)
+    last = collect.read_json(out / f"{len(tasks):02d}-{tasks[-1]}" / "done.json")["eval"]
+    results.update(matrix=matrix, final=float(m[-1].mean()),
+                   forgetting=dict(zip(tasks, forgetting(m).tolist())),
+                   mean_forgetting=float(forgetting(m).mean()),
+                   mean_return=last["aggregate"]["mean_return"], trainable_params=trainable,
+                   trainable_fraction=trainable / total)
+    if eval_pretrain:  # L2M-oracle has no modulator for these tasks: the base model scores them
+        ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000,
+                               device, bf16, method=None if method == "l2m-oracle" else learner,
+                               label="pre-training tasks, after")
         results["pretrain_after"] = ev["aggregate"]
-        pretrain._write_json(out / "pretrain_after.json", ev)
+        collect.write_json(out / "pretrain_after.json", ev)
     results["wall_s"] = round(time.time() - t0, 1)
-    pretrain._write_json(out / "results.json", results)
+    collect.write_json(out / "results.json", results)
     return results
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
-    p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined with '+'")
+    p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined with "
+                   "'+' (default dmc6 when --tasks is not given)")
     p.add_argument("--tasks", help="comma-separated tasks in the order to learn them")
     finetune.add_stage_flags(p, PRESETS, "continual")  # runs go to OUT/<suite>/<method>/
-    p.add_argument("--eval-pretrain", action="store_true", help="also score the pre-training tasks before/after")
-    pretrain.add_config_flags(p, ContinualConfig, types={"lr": float, "pool_size": int, "identity_steps": int},
+    p.add_argument("--eval-pretrain", action="store_true",
+                   help="also score the pre-training tasks before and after (retention)")
+    pretrain.add_config_flags(p, ContinualConfig, PRESETS,
+                              types={"lr": float, "pool_size": int, "identity_steps": int},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
@@ -281,14 +294,20 @@ def main(argv=None):
     if not args.suite and not args.tasks:
         args.suite = "dmc6"
     tasks = collect.resolve_tasks(args.suite, args.tasks)
-    cfg = ContinualConfig(**pretrain.config_values(args, ContinualConfig, PRESETS[args.preset]))
-    pretrained, data, out = finetune.stage_paths(args, "continual")
-    name = args.suite or "tasks"
+    cfg = pretrain.make_config(ContinualConfig, args, PRESETS[args.preset])
+    if cfg.identity_keys and "l2m" not in methods:
+        raise collect.UserError("--identity-keys are L2M's (section 3.3): use them with --method l2m")
+    pretrained, data, root = finetune.stage_paths(args, "continual")
+    changed = {k: v for k, v in dataclasses.asdict(cfg).items()
+               if v != dataclasses.asdict(ContinualConfig(**PRESETS[args.preset]))[k]}
+    name = args.suite or "+".join(tasks)
     for m in methods:
         folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")
-        res = run(m, tasks, cfg, pretrained, data, out / name / folder, args.eval_pretrain)
+        res = run(m, tasks, cfg, pretrained, data, root / name / folder, args.eval_pretrain, changed,
+                  args.preset)
         print(f"{m} on {name}: final {res['final']:.3f}, forgetting {res['mean_forgetting']:.3f}"
-              + (f", pre-training {res['pretrain_before']} -> {res['pretrain_after']}" if args.eval_pretrain else ""))
+              + (f", pre-training {res['pretrain_before']} -> {res['pretrain_after']}"
+                 if args.eval_pretrain else ""))
 
 
 if __name__ == "__main__":

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
-import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,7 @@ import torch
 import collect
 import model as M
 import pretrain
+from pretrain import flag
 
 SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tuning", "prefix-tuning",
           "p-tuning-v2"]
@@ -42,33 +44,87 @@ MT_STEPS_PER_TASK = 0.625
 @dataclass
 class FinetuneConfig:
     """The paper's settings (appendix 'Single-Task Fine-Tuning'); PRESETS and flags override them."""
-    steps: int = 100_000          # updates per task (multi-task baselines: MT_STEPS_PER_TASK of it per task)
-    batch_size: int = 256         # the paper's continual batch size; its single-task one is not stated
-    lr: float | None = None       # None: 1e-4, or 1e-3 for the prompt methods (appendix), times lr_scale
-    lr_scale: float = 1.0         # multiplies those defaults; preset small: 10, for 0.5% of the updates
-    eval_every: int = 10_000
-    eval_episodes: int = 10
-    lora_rank: int = 8
-    lora_targets: str = "q,v,fc"  # query, value and the MLP (section 2.2)
-    prompt_length: int = 25
-    prompt_dropout: float = 0.2
-    adapter_reduction: int = 16
-    bf16: bool = True
-    seed: int = 0
+    steps: int = flag(100_000, "updates per task (multi-task baselines: 0.625 of it per task)", low=1)
+    batch_size: int = flag(256, "sequences per update (the paper's continual batch size; its "
+                                "single-task one is not stated)", low=1)
+    lr: float | None = flag(None, "learning rate (default: 1e-4, the prompt methods 1e-3, as the "
+                                  "appendix; times --lr-scale)", low=0.0)
+    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the small "
+                                "preset's few updates need a larger step)", low=0.0)
+    eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end)", low=0)
+    eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
+    lora_rank: int = flag(8, "LoRA rank r (eq. 1)", low=1)
+    lora_targets: str = flag("q,v,fc", "the layers LoRA modulates: q, k, v, proj, fc, mlp_proj "
+                                       "(section 2.2: query, value and the MLP)")
+    prompt_length: int = flag(25, "tokens of prompt- and prefix-tuning's prompt", low=1)
+    prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
+    adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
+    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
+    seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation", low=0)
 
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
-    # ~2 min per task and method on one CPU core (~5 updates/s at batch 32, the small model): 0.5% of the
-    # paper's updates, so 10x its learning rates (at 1x, 500 updates leave LoRA's greedy actions unchanged)
+    # ~2 min per task and method on one CPU core (~5 updates/s at batch 32, the small model): 0.5% of
+    # the paper's updates, so 10x its learning rates (at 1x, 500 updates leave LoRA's greedy actions
+    # unchanged)
     "small": dict(steps=500, batch_size=32, eval_every=250, eval_episodes=3, lr_scale=10.0),
     "paper": dict(),
 }
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
 
 
-def default_lr(method: str) -> float:
+def default_lr(method: str, tasks: list[str] = ()) -> float:
+    """The appendix's learning rates: L2M 5e-5 on CW10 and 1e-4 on DMC6; prompt methods and L2P 1e-3;
+    everything else 1e-4."""
+    if method in ("l2m", "l2m-oracle"):
+        return 5e-5 if tasks and all(collect.domain_of(t) == "metaworld" for t in tasks) else 1e-4
     return 1e-3 if method in PROMPT_METHODS or method.startswith("l2p") else 1e-4
+
+
+def loop_config(cfg, lr: float, steps: int, evaluate: bool = True) -> pretrain.TrainConfig:
+    """The training loop of every fine-tuning run (finetune.py and continual.py): a constant learning
+    rate (the appendix names no schedule), no warm-up, cfg's batch, evaluation and seed."""
+    return pretrain.TrainConfig(
+        steps=steps, batch_size=cfg.batch_size, lr=lr, min_lr=lr, warmup_steps=0,
+        eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes if evaluate else 0,
+        log_every=max(1, min(100, steps // 20)), ckpt_every=max(1, min(10_000, steps // 4)),
+        bf16=cfg.bf16, seed=cfg.seed)
+
+
+def data_fingerprint(datasets: dict) -> dict:
+    """task -> a short hash of its dataset's arrays (their sha256s in meta.json): another dataset of
+    the same task makes another run."""
+    return {t: hashlib.sha256(json.dumps(d.meta["sha256"], sort_keys=True).encode()).hexdigest()[:16]
+            for t, d in datasets.items()}
+
+
+IDENTITY = ("stage", "method", "tasks", "settings", "data")  # what a run computes from (and its base)
+
+
+def finished(out: Path, record: dict) -> bool:
+    """Whether `out` holds the finished run of `record`. A run folder is reused only for the same
+    stage, method, tasks, settings, datasets and base checkpoint (sha256); any other is refused in one
+    line naming what differs, never silently returned or overwritten."""
+    if not (out / "config.json").exists():
+        if (out / "ckpt.pt").exists():
+            raise collect.UserError(f"{out} holds a run without config.json (an older version's): "
+                                    "remove that folder, or pass another --out")
+        return False
+    old = collect.read_json(out / "config.json")
+    diffs = [f"{k} {old.get(k)} there, {record[k]} here" for k in ("stage", "method", "tasks")
+             if old.get(k) != record[k]]
+    settings = old.get("settings", {})
+    diffs += [f"--{k.replace('_', '-')} {settings.get(k)} there, {v} here"
+              for k, v in record["settings"].items() if settings.get(k) != v]
+    if old.get("pretrained", {}).get("sha256") != record["pretrained"]["sha256"]:
+        diffs.append(f"--pretrained: another base checkpoint there ({old.get('pretrained', {}).get('path')})")
+    if old.get("data") != record["data"]:
+        diffs.append("--data: other datasets there")
+    if diffs:
+        raise collect.UserError(f"{out} holds another run ({'; '.join(diffs)}); pass another --out to "
+                                "keep both, or remove that folder to replace it")
+    return (out / "results.json").exists()
 
 
 def check_task_fits(model, task: str, what: str = "the pre-trained model") -> None:
@@ -85,20 +141,25 @@ def check_task_fits(model, task: str, what: str = "the pre-trained model") -> No
         raise collect.UserError(f"{task} lies outside {what}'s spaces: {'; '.join(problems)}")
 
 
-def prepare(method: str, net: M.MDDT, cfg: FinetuneConfig):
-    """Freeze exactly what `method` leaves frozen; attach its new parameters as `net.peft` (so they train,
-    checkpoint and move with the model). Returns the PEFT module or None."""
-    if method in ("ft", *MULTI):
-        net.requires_grad_(True)
-        return None
-    net.requires_grad_(False)
+def freeze(method: str, net: M.MDDT) -> None:
+    """The full-model methods: train every parameter (ft and the multi-task baselines), only the action
+    head (ft-head), or the last block and the head (ft-last+head)."""
+    net.requires_grad_(method in ("ft", *MULTI))
     if method == "ft-head":
         net.head.requires_grad_(True)
-        return None
     if method == "ft-last+head":
         for m in (net.blocks[-1], net.ln_f, net.head):
             m.requires_grad_(True)
+
+
+def prepare(method: str, net: M.MDDT, cfg: FinetuneConfig):
+    """Freeze exactly what `method` leaves frozen; attach its new parameters as `net.peft` (so they train,
+    checkpoint and move with the model). Returns the method (model.py's `kwargs, aux = method(model,
+    batch, task)`) or None for the full-model methods."""
+    if method in ("ft", "ft-head", "ft-last+head", *MULTI):
+        freeze(method, net)
         return None
+    net.requires_grad_(False)
     options = {"lora": dict(rank=cfg.lora_rank, targets=tuple(cfg.lora_targets.split(","))),
                "adapters": dict(reduction=cfg.adapter_reduction)}.get(method, {})
     if method in PROMPT_METHODS:
@@ -110,12 +171,6 @@ def prepare(method: str, net: M.MDDT, cfg: FinetuneConfig):
     return net.peft
 
 
-def method_kwargs(net):
-    """The forward/act inputs of the attached method: a function of the batch, or None."""
-    peft = getattr(net, "peft", None)
-    return None if peft is None else (lambda batch, task_index=None: peft(net, batch)[0])
-
-
 def trainable_state(net) -> dict:
     return {k: v.detach().cpu() for k, v in net.named_parameters() if v.requires_grad}
 
@@ -123,60 +178,75 @@ def trainable_state(net) -> dict:
 def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
     """A fine-tuned model: the pre-trained checkpoint it names (or `pretrained`) plus what trained. Refuses
     a base whose sha256 differs from the one it was trained on."""
-    ft = pretrain.read_checkpoint(path, device)
-    base = pretrained or ft["pretrained"]["path"]
-    if ft["pretrained"]["sha256"] is not None:  # None: ft-mt-scratch has no base
-        if not Path(base).exists() or collect.sha256(base) != ft["pretrained"]["sha256"]:
-            raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 "
-                                    f"{ft['pretrained']['sha256'][:12]}..., not {base}; pass that checkpoint")
+    ft = collect.read_checkpoint(path, device)
+    if ft.get("stage") != "finetune":
+        raise collect.UserError(f"{path}: not a finetuned.pt of finetune.py")
+    base, sha = pretrained or ft["pretrained"]["path"], ft["pretrained"]["sha256"]
+    if sha is not None:  # None: ft-mt-scratch has no base
+        if not Path(base).exists() or collect.sha256(base) != sha:
+            raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 {sha[:12]}..., "
+                                    f"not {base}; pass that checkpoint")
         net = pretrain.load_pretrained(base, device)
     else:
         net = M.MDDT(M.Config(**ft["model"])).to(device)
-    prepare(ft["method"], net, FinetuneConfig(**ft["finetune"]))
+    prepare(ft["method"], net, FinetuneConfig(**ft["settings"]))
     missing = set(trainable_state(net)) ^ set(ft["trainable"])
     if missing:
-        raise collect.UserError(f"{path}: parameters {sorted(missing)[:3]} do not match method {ft['method']}")
+        raise collect.UserError(f"{path}: parameters {sorted(missing)[:3]} do not match method "
+                                f"{ft['method']}")
     net.load_state_dict(ft["trainable"], strict=False)
     return net
 
 
-def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str | None, data: str, out: Path,
-        resume: bool = False) -> dict:
-    """Fine-tune one model with `method` on `tasks` (one task; all of them for the multi-task baselines)."""
-    datasets = pretrain.load_datasets(tasks, data)
+def base_model(method: str, pretrained: str, datasets: dict) -> tuple[M.MDDT, str | None]:
+    """(the model a run starts from, the sha256 of the weights it inherits). ft-mt-scratch: the
+    pre-trained architecture with fresh weights (its state scale from the fine-tuning data, if the
+    base standardises states), so no sha."""
+    net = pretrain.load_pretrained(pretrained)
+    if method != "ft-mt-scratch":
+        return net, collect.sha256(pretrained)
+    fresh = M.MDDT(net.cfg)
+    if not torch.all(net.state_std == 1):
+        fresh.set_state_norm(*pretrain.state_stats(list(datasets.values())))
+    return fresh, None
+
+
+def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, data: str, out: Path,
+        changed: dict | None = None, preset: str | None = None) -> dict:
+    """Fine-tune one model with `method` on `tasks` (one task; all of them for the multi-task
+    baselines) into the run folder `out`; a finished run of the same settings is returned as it is.
+    changed: the settings given as flags (recorded for analyze.py's ablation labels)."""
+    t0 = time.time()
+    # 1) inputs: datasets, the base model, the method (seeded: its initial parameters)
+    datasets = pretrain.load_datasets(tasks, data, preset=preset)
     torch.manual_seed(cfg.seed)
-    if method == "ft-mt-scratch":  # the pre-trained architecture, fresh weights
-        base = pretrain.load_pretrained(pretrained) if pretrained else None
-        net = M.MDDT(base.cfg if base is not None else M.config_for("small"))
-        base_sha = None
-    else:
-        net = pretrain.load_pretrained(pretrained)
-        base_sha = collect.sha256(pretrained)
+    net, base_sha = base_model(method, pretrained, datasets)
     for t in tasks:
         check_task_fits(net, t)
-    prepare(method, net, cfg)
+    peft = prepare(method, net, cfg)
+    # 2) the run's identity: reuse a finished run of it, continue a killed one, refuse any other
+    record = {"stage": "finetune", "method": method, "tasks": tasks, "settings": dataclasses.asdict(cfg),
+              "changed": changed or {}, "pretrained": {"path": str(pretrained), "sha256": base_sha},
+              "data": data_fingerprint(datasets)}
+    if finished(out, record):
+        print(f"{method} {','.join(tasks)}: complete in {out}, skipped", file=sys.stderr)
+        return collect.read_json(out / "results.json")
+    # 3) train, then what finished: the trained parameters, results.json last (it marks the run done)
     trainable, total = M.trainable_params(net)
     lr = cfg.lr or default_lr(method) * cfg.lr_scale
     steps = round(cfg.steps * MT_STEPS_PER_TASK * len(tasks)) if method in MULTI else cfg.steps
-    tcfg = pretrain.TrainConfig(
-        suite=None, tasks=",".join(tasks), data=data, out=str(out), steps=steps, batch_size=cfg.batch_size,
-        lr=lr, min_lr=lr, warmup_steps=0,  # a constant learning rate: the appendix names no schedule
-        eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes, log_every=max(1, min(100, steps // 20)),
-        ckpt_every=max(1, min(10_000, steps)), bf16=cfg.bf16, seed=cfg.seed, dropout=net.cfg.dropout,
-        model_size="custom")
-    kw = method_kwargs(net)
     print(f"finetune {method} on {','.join(tasks)}: {trainable:,} of {total:,} parameters train "
           f"({trainable / total:.2%}), lr {lr:g} -> {out}", file=sys.stderr)
-    ev = pretrain.train(net, datasets, tcfg, forward_kwargs=kw, act_kwargs=kw, resume=resume)
-    ev = dict(ev or {}, method=method, trainable_params=trainable, trainable_fraction=trainable / total)
-    pretrain._write_json(out / "eval.json", ev)
-    state = {"method": method, "trainable": trainable_state(net), "model": dataclasses.asdict(net.cfg),
-             "finetune": dataclasses.asdict(cfg), "tasks": tasks,
-             "pretrained": {"path": str(pretrained), "sha256": base_sha}}
-    tmp = out / ".finetuned.pt.tmp"
-    torch.save(state, tmp)
-    os.replace(tmp, out / "finetuned.pt")
-    return ev
+    ev = pretrain.train(net, peft, datasets, loop_config(cfg, lr, steps), out, record=record,
+                        resume=(out / "ckpt.pt").exists())
+    state = {"stage": "finetune", "method": method, "trainable": trainable_state(net),
+             "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,
+             "pretrained": record["pretrained"]}
+    collect.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
+    results = dict(ev or {}, method=method, trainable_params=trainable, trainable_fraction=trainable / total,
+                   wall_s=round(time.time() - t0, 1))
+    collect.write_json(out / "results.json", results)
+    return results
 
 
 def count_params(method: str, cfg: FinetuneConfig, size: str) -> dict:
@@ -190,55 +260,58 @@ def count_params(method: str, cfg: FinetuneConfig, size: str) -> dict:
 
 def add_stage_flags(p, presets: dict, stage: str) -> None:
     """The flags finetune.py and continual.py share: the checkpoint to start from, preset, data and output."""
-    p.add_argument("--pretrained", help="pre-training checkpoint (default: runs/<preset>/pretrain/ckpt.pt)")
-    p.add_argument("--preset", choices=list(presets), default="small")
-    p.add_argument("--data", help="dataset root (default: data/<preset>)")
+    p.add_argument("--pretrained", help="the pre-trained checkpoint (default: runs/<preset>/pretrain/"
+                   f"ckpt.pt; for small, if absent, the one that ships: {pretrain.SHIPPED['small'].name})")
+    pretrain.add_preset_flag(p, presets, "the settings of this stage (and the default paths)")
+    p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>)")
     p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
 
 
 def stage_paths(args, stage: str) -> tuple[str, str, Path]:
-    """(pretrained, data, out) with the preset's defaults; one line naming the command if the checkpoint is missing."""
+    """(pretrained, data, out) with the preset's defaults; one line naming the command if the checkpoint
+    is missing, or if --out cannot be written."""
     pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
     shipped = pretrain.SHIPPED.get(args.preset)
     if not args.pretrained and not Path(pretrained).exists() and shipped and shipped.exists():
         pretrained = str(shipped)  # no pre-training of our own: the checkpoint that ships with the repository
     if not Path(pretrained).exists():
-        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `bash reproduce.sh "
-                                f"{args.preset}` (or `python pretrain.py --preset {args.preset} --out "
-                                f"{Path(pretrained).parent}`)")
-    return pretrained, args.data or f"data/{args.preset}", Path(args.out or f"runs/{args.preset}/{stage}")
+        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `python pretrain.py "
+                                f"--preset {args.preset}` (it names the collect.py commands for "
+                                f"data/{args.preset} if the data is missing), or pass --pretrained")
+    out = pretrain.writable_folder(args.out or f"runs/{args.preset}/{stage}")
+    return pretrained, args.data or f"data/{args.preset}", out
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all'")
-    p.add_argument("--task", help="a task, e.g. hammer-v3, or several comma-separated, fine-tuned one by one")
+    p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all' "
+                   "(the nine single-task methods)")
+    p.add_argument("--tasks", "--task", help="comma-separated tasks, e.g. hammer-v3, fine-tuned one by "
+                   "one (the multi-task baselines: all at once)")
     p.add_argument("--suite", help="every task of a suite in turn (cw10, dmc6, or joined with '+')")
     add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
-    p.add_argument("--resume", action="store_true", help="continue runs whose ckpt.pt exists")
     p.add_argument("--count-params", action="store_true", help="print trainable parameters as JSON and exit")
-    pretrain.add_config_flags(p, FinetuneConfig, types={"lr": float})
+    pretrain.add_config_flags(p, FinetuneConfig, PRESETS, types={"lr": float})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]
     if unknown:
-        raise collect.UserError(f"unknown method {unknown[0]!r}; valid methods: {', '.join(SINGLE + MULTI)}, all")
-    cfg = FinetuneConfig(**pretrain.config_values(args, FinetuneConfig, PRESETS[args.preset]))
+        raise collect.UserError(f"unknown method {unknown[0]!r}; valid methods: "
+                                f"{', '.join(SINGLE + MULTI)}, all")
+    cfg = pretrain.make_config(FinetuneConfig, args, PRESETS[args.preset])
     if args.count_params:
         for m in methods:
             print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))
         return
-    tasks = collect.resolve_tasks(args.suite, args.task)
+    tasks = collect.resolve_tasks(args.suite, args.tasks)
     pretrained, data, root = stage_paths(args, "finetune")
+    changed = {k: v for k, v in dataclasses.asdict(cfg).items()
+               if v != dataclasses.asdict(FinetuneConfig(**PRESETS[args.preset]))[k]}
     for m in methods:
-        groups = [tasks] if m in MULTI else [[t] for t in tasks]
-        for group in groups:
-            out = root / m / (group[0] if len(group) == 1 else args.suite or "tasks")
-            if (out / "finetuned.pt").exists():
-                print(f"{m} {group[0] if len(group) == 1 else args.suite}: complete, skipped", file=sys.stderr)
-                continue
-            ev = run(m, group, cfg, pretrained, data, out, resume=args.resume or (out / "ckpt.pt").exists())
-            print(f"{m} {','.join(group)}: {pretrain.summary(ev)}")
+        for group in ([tasks] if m in MULTI else [[t] for t in tasks]):
+            name = group[0] if len(group) == 1 else args.suite or "+".join(group)
+            ev = run(m, group, cfg, pretrained, data, root / m / name, changed, args.preset)
+            print(f"{m} {name}: {pretrain.summary(ev) if 'aggregate' in ev else 'no evaluation'}")
 
 
 if __name__ == "__main__":

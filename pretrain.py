@@ -39,67 +39,83 @@ import collect
 import model as M
 
 
-def _f(default, help):  # a dataclass field whose help text is also the --flag's help
-    return field(default=default, metadata={"help": help})
+def flag(default, help, low=None):
+    """A dataclass field whose help text is also its --flag's help; `low`: the smallest valid value."""
+    return field(default=default, metadata={"help": help, "low": low})
+
+
+@dataclass
+class PretrainConfig:
+    """What pre-training runs on and what it builds: data, run folder, model. Defaults: the paper's."""
+    suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
+    tasks: str | None = flag(None, "comma-separated task names instead of --suite")
+    data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>)")
+    out: str | None = flag(None, "run folder: metrics.jsonl, eval.json, ckpt.pt "
+                                 "(default: runs/<preset>/pretrain)")
+    model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")
+    action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action token "
+                                  "(the single-domain DT of the appendix)")
+    dropout: float = flag(0.2, "dropout in the trunk and on the embeddings", low=0.0)
+    embed_ln: bool = flag(True, "LayerNorm over the embedded tokens (the authors' HF Decision Transformer)")
+    history_drop: float = flag(0.0, "training: each past timestep hides its action and reward tokens "
+                                    "from later ones with this chance (0: the paper; not in the paper: "
+                                    "stops copying)", low=0.0)
+    state_norm: bool = flag(False, "standardise each state dim by the training data's mean and std (not "
+                                   "in the paper: small models learn to read the state much faster)")
+    context: int = flag(5, "timesteps per sequence (9 tokens each: 45 tokens)", low=1)
 
 
 @dataclass
 class TrainConfig:
-    """Defaults are the paper's (appendix 'Pre-training'); PRESETS and flags override them."""
-    suite: str | None = _f("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
-    tasks: str | None = _f(None, "comma-separated task names instead of --suite")
-    data: str = _f("data", "dataset root written by collect.py (DATA/<domain>/<task>/)")
-    out: str = _f("runs/pretrain", "run folder: metrics.jsonl, eval.json, ckpt.pt")
-    model_size: str = _f("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M for everything after")
-    action_head: str = _f("ce", "'ce': tokenized actions (MDDT); 'mse': continuous (single-domain DT)")
-    dropout: float = _f(0.2, "dropout in the trunk and on the embeddings")
-    embed_ln: bool = _f(True, "LayerNorm over the embedded tokens (the authors' HF Decision Transformer)")
-    history_drop: float = _f(0.0, "training: each past timestep hides its action and reward tokens from "
-                                  "later ones with this chance (0: the paper; not in the paper: stops copying)")
-    state_norm: bool = _f(False, "standardise each state dim by the training data's mean and std (not in "
-                                 "the paper: small models learn to read the state much faster)")
-    context: int = _f(5, "timesteps per sequence (9 tokens each: 45 tokens)")
-    steps: int = _f(1_000_000, "optimizer updates")
-    batch_size: int = _f(1024, "sequences per update, over all processes and accumulation steps")
-    grad_accum: int = _f(1, "split each process's share of the batch into this many micro-batches")
-    lr: float = _f(1e-4, "peak learning rate (AdamW)")
-    min_lr: float = _f(1e-6, "the cosine decay ends here")
-    warmup_steps: int = _f(4000, "linear warm-up from 0 to --lr")
-    weight_decay: float = _f(0.01, "AdamW's decoupled weight decay (matmul weights only)")
+    """The training loop's settings, shared by every stage (appendix 'Pre-training' for the defaults)."""
+    steps: int = flag(1_000_000, "optimizer updates", low=1)
+    batch_size: int = flag(1024, "sequences per update, over all processes and accumulation steps", low=1)
+    grad_accum: int = flag(1, "split each process's share of the batch into this many micro-batches", low=1)
+    lr: float = flag(1e-4, "peak learning rate (AdamW)", low=0.0)
+    min_lr: float = flag(1e-6, "the cosine decay ends here", low=0.0)
+    warmup_steps: int = flag(4000, "linear warm-up from 0 to --lr", low=0)
+    weight_decay: float = flag(0.01, "AdamW's decoupled weight decay (the trunk's matmul weights only)",
+                               low=0.0)
     # The paper keeps "default values for remaining parameters": PyTorch's AdamW betas.
-    beta1: float = _f(0.9, "AdamW beta1")
-    beta2: float = _f(0.999, "AdamW beta2")
-    grad_clip: float = _f(0.25, "clip the global gradient norm to this")
-    bf16: bool = _f(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with AMX/AVX512-BF16)")
-    compile: bool = _f(False, "torch.compile the forward and loss (bench.py --only train measures it: on a "
-                              "CPU it does not pay); fine-tuning hooks always run eager")
-    eval_every: int = _f(50_000, "evaluate online every N updates (0: only at the end)")
-    eval_episodes: int = _f(10, "episodes per task and evaluation (0: no evaluation)")
-    log_every: int = _f(100, "write the mean loss to metrics.jsonl every N updates")
-    ckpt_every: int = _f(10_000, "write ckpt.pt every N updates (also at every evaluation and at the end)")
-    seed: int = _f(0, "seeds the model, the data sampling and the evaluation episodes")
-    threads: int = _f(0, "CPU threads per process (0: PyTorch's default); exact --resume needs the same")
+    beta1: float = flag(0.9, "AdamW beta1", low=0.0)
+    beta2: float = flag(0.999, "AdamW beta2", low=0.0)
+    grad_clip: float = flag(0.25, "clip the global gradient norm to this", low=0.0)
+    bf16: bool = flag(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with AMX or "
+                            "AVX512-BF16)")
+    compile: bool = flag(False, "torch.compile the forward and loss (bench.py --only train measures it: on "
+                                "a CPU it does not pay); methods' hooks always run eager")
+    eval_every: int = flag(50_000, "evaluate online every N updates (0: only at the end)", low=0)
+    eval_episodes: int = flag(10, "episodes per task and evaluation (0: no evaluation)", low=0)
+    log_every: int = flag(100, "write the mean loss to metrics.jsonl every N updates", low=1)
+    ckpt_every: int = flag(10_000, "write ckpt.pt every N updates (also at every evaluation and the end)",
+                           low=1)
+    seed: int = flag(0, "seeds the model, the data sampling and the evaluation episodes", low=0)
+    threads: int = flag(0, "CPU threads per process (0: PyTorch's default); exact --resume needs the same",
+                        low=0)
 
 
+# --preset P: pre-training's values (PretrainConfig and TrainConfig fields) for P
 PRESETS = {
     # seconds on a laptop CPU: for tests and CI; learns little
     # (one thread: ops this small gain nothing from two, and on a busy machine OpenMP threads spin)
     "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30, eval_every=0,
-                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1, state_norm=True, history_drop=0.5),
-    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a small model
-    # learn far more per CPU-second (bench.py --only learn; README 'Learning per CPU-second'): standardised
-    # states, history dropout 0.5, no dropout; and a 10x higher lr for a 0.57M-parameter model
-    "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000, dropout=0.0,
-                  state_norm=True, history_drop=0.5, eval_every=12_000, eval_episodes=10, log_every=100,
-                  ckpt_every=1000, threads=1),
+                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1, state_norm=True,
+                 history_drop=0.5),
+    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a small
+    # model learn far more per CPU-second (bench.py --only learn; README 'Learning per CPU-second'):
+    # standardised states, history dropout 0.5, no dropout; and a 10x higher lr for 0.57M parameters
+    "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000,
+                  dropout=0.0, state_norm=True, history_drop=0.5, eval_every=12_000, eval_episodes=10,
+                  log_every=100, ckpt_every=1000, threads=1),
     # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
-    "paper": dict(model_size="40M", steps=1_000_000, batch_size=1024, lr=1e-4, warmup_steps=4000,
-                  eval_every=50_000, eval_episodes=10),
+    "paper": dict(),
 }
+DEFAULT_PRESET = "small"  # the same default preset in every stage
+
 
 # Fields a resumed run may change without changing what it computes (everything else must match).
-OPERATIONAL = {"suite", "tasks", "data", "out", "eval_every", "eval_episodes", "log_every", "ckpt_every",
-               "grad_accum", "bf16", "threads", "compile"}
+OPERATIONAL = {"eval_every", "eval_episodes", "log_every", "ckpt_every", "grad_accum", "bf16", "threads",
+               "compile"}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from seeds the data collectors did not use
 
 
@@ -131,7 +147,9 @@ def sample_batch(datasets: list, batch_size: int, context: int, rng: np.random.G
     `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
     counts = batch_counts(datasets, batch_size, rng)
     parts = [d.sample(int(c), context, rng) for d, c in zip(datasets, counts) if c > 0]
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    batch["task"] = np.repeat(np.arange(len(datasets)), counts)  # each window's index into datasets
+    return batch
 
 
 def to_tensors(batch: dict, device) -> dict:
@@ -143,15 +161,20 @@ def to_tensors(batch: dict, device) -> dict:
     return t
 
 
-def load_datasets(tasks: list[str], data: str, suite: str | None = None) -> dict:
-    """Every task's dataset, or one UserError naming the missing tasks and the collect.py commands that
-    make them (collect.py skips complete tasks, so a suite's command is safe to rerun)."""
+SAC_MINUTES = {"small": 9}  # per DMControl task on one CPU core (collect.py --policy sac, measured)
+
+
+def load_datasets(tasks: list[str], data: str, suite: str | None = None, preset: str | None = None):
+    """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and the
+    collect.py commands that make them (collect.py skips complete tasks: a command is safe to rerun)."""
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
     if missing:
-        policy = {"metaworld": "--policy scripted", "dmcontrol": "--policy sac"}
-        groups = {s: [t for t in collect.SUITES[s] if t in missing] for s in (suite or "").lower().split("+") if s}
-        groups = {f"--suite {s}": ts for s, ts in groups.items() if ts}
+        policy = {"metaworld": "--policy scripted",
+                  "dmcontrol": "--policy sac" + (f" --preset {preset}" if preset else "")}
+        suites = [s for s in (suite or "").lower().split("+") if s in collect.SUITES]
+        groups = {f"--suite {s}": [t for t in collect.SUITES[s] if t in missing] for s in suites}
+        groups = {sel: ts for sel, ts in groups.items() if ts}
         for domain in policy:  # anything not covered by a suite: --tasks lists
             covered = {t for g in groups.values() for t in g}
             rest = [t for t in missing if collect.domain_of(t) == domain and t not in covered]
@@ -160,8 +183,11 @@ def load_datasets(tasks: list[str], data: str, suite: str | None = None) -> dict
         cmds = [f"`python collect.py {sel} {policy[collect.domain_of(ts[0])]} --out {data}`"
                 for sel, ts in groups.items()]
         names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        n_sac = sum(collect.domain_of(t) == "dmcontrol" for t in missing)
+        cost = (f" (SAC: ~{n_sac * SAC_MINUTES[preset]} min on one CPU core)"
+                if n_sac and preset in SAC_MINUTES else "")
         raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks ({names}); "
-                                f"make them with {' and '.join(cmds)}")
+                                f"make them with {' and '.join(cmds)}{cost}")
     return {t: collect.load_dataset(folder(t)) for t in tasks}
 
 
@@ -170,7 +196,7 @@ def load_datasets(tasks: list[str], data: str, suite: str | None = None) -> dict
 
 @torch.no_grad()
 def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: int = 0, device="cpu",
-             bf16: bool = False, act_kwargs=None, label: str = "eval") -> dict:
+             bf16: bool = False, method=None, label: str = "eval") -> dict:
     """Roll out `episodes` episodes of every task, all environments stepped together (collect.VecEnv),
     and return per-task scores and their aggregates.
 
@@ -179,8 +205,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     scale and falls by each scaled reward (section 2.3). The context is the last min(t + 1, context)
     timesteps: all environments are in lockstep, so they share one length and need no padding. Only
     environments still running are fed (Meta-World ends after 200 steps, DMControl after 1000).
-    act_kwargs: extra inputs of `model.act` (prompt/prefix/mod): a dict, or a function of the inputs dict
-    and each environment's task index into `tasks` (L2M-oracle routes by it).
+    method: a fine-tuning method of model.py, called `kwargs, aux = method(model, inputs, task)` with
+    each environment's task index into `tasks` (L2M-oracle routes by it); its kwargs go to `model.act`.
     """
     was_training = model.training
     model.eval()
@@ -207,7 +233,7 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
         live, T = np.flatnonzero(~vec.done), min(t + 1, K)
         inputs = {k: torch.from_numpy(h[live, -T:]).to(device) for k, h in hist.items()}
         inputs["act_mask"] = act_mask[live]
-        kw = act_kwargs(inputs, task_index[torch.from_numpy(live)]) if callable(act_kwargs) else (act_kwargs or {})
+        kw = method(model, inputs, task_index[torch.from_numpy(live)])[0] if method is not None else {}
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             a = model.act(**inputs, **kw)
         actions = np.zeros((n, A), np.float32)
@@ -289,9 +315,9 @@ def _rng_state(device) -> tuple:
     return (torch.get_rng_state(), torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
 
 
-def save_checkpoint(path: Path, model, optimizer, step, data_rng, cfg, tasks, rank, world, device) -> None:
+def save_checkpoint(path: Path, model, optimizer, step, data_rng, record, rank, world, device) -> None:
     """All ranks call this (it gathers every rank's torch RNG, for dropout); rank 0 writes, atomically:
-    a temporary file renamed over the old one, so a kill mid-write leaves the previous checkpoint."""
+    a kill mid-write leaves the previous checkpoint. record: the run's config (loop, model, tasks)."""
     torch_rng = [None] * world
     if world > 1:
         dist.all_gather_object(torch_rng, _rng_state(device))
@@ -301,65 +327,84 @@ def save_checkpoint(path: Path, model, optimizer, step, data_rng, cfg, tasks, ra
         return
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
             "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng, "python": random.getstate()},
-            "config": {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(model.cfg), "tasks": tasks}}
+            "config": record}
     collect.atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
-def check_compatible(ckpt: dict, cfg: TrainConfig, model, tasks: list[str], path) -> None:
-    """A checkpoint continues only the run that wrote it: same model, tasks and training settings."""
-    saved = ckpt["config"]
-    diffs = [f"model {k}: {v} in the checkpoint, {getattr(model.cfg, k, None)} now"
-             for k, v in saved["model"].items() if getattr(model.cfg, k, None) != v]
-    diffs += [f"{k}: {v} in the checkpoint, {getattr(cfg, k, None)} now" for k, v in saved["train"].items()
-              if k not in OPERATIONAL and getattr(cfg, k, None) != v]
-    if saved["tasks"] != tasks:
-        diffs.append(f"tasks: {len(saved['tasks'])} in the checkpoint ({','.join(saved['tasks'][:3])},...), "
-                     f"{len(tasks)} now")
+PATHS = {"suite", "tasks", "data", "out"}  # where a run reads and writes, not what it computes
+
+
+def check_compatible(saved: dict, record: dict, path) -> None:
+    """A checkpoint continues only the run that wrote it: the same model, tasks and settings (its
+    `record`, less OPERATIONAL loop fields and paths)."""
+    diffs = []
+    for part in ("stage", "method", "run", "model", "train"):
+        old, new = saved.get(part), record.get(part)
+        if isinstance(old, dict) and isinstance(new, dict):
+            diffs += [f"{k.replace('_', '-')} {old[k]} in the checkpoint, {new.get(k)} now" for k in old
+                      if k not in OPERATIONAL | PATHS and old[k] != new.get(k)]
+        elif old is not None and old != new:
+            diffs.append(f"{part} {old} in the checkpoint, {new} now")
+    if saved["tasks"] != record["tasks"]:
+        gone = [t for t in saved["tasks"] if t not in record["tasks"]]
+        added = [t for t in record["tasks"] if t not in saved["tasks"]]
+        diffs.append(f"tasks: the checkpoint has {', '.join(gone) or 'none'} that this run lacks and "
+                     f"lacks {', '.join(added) or 'none'}" if gone or added else "tasks in another order")
     if diffs:
-        raise collect.UserError(f"{path} is from another config ({'; '.join(diffs)}); pass the same flags "
+        raise collect.UserError(f"{path} is from another run ({'; '.join(diffs)}); pass the same flags "
                                 "to continue it, or a new --out")
 
 
-def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kwargs=None, extra_loss=None,
-          eval_tasks=None, eval_targets=None, act_kwargs=None, resume: bool = False):
+def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
+          eval_tasks=None, eval_targets=None, resume: bool = False):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write metrics.jsonl,
-    ckpt.pt and eval.json into cfg.out (rank 0). Returns the final evaluation (None without one).
+    ckpt.pt and eval.json into the run folder `out` (rank 0). Returns the final evaluation (None
+    without one). Every stage trains through here:
 
-    Reused by the fine-tuning stages:
-      * freeze parameters (requires_grad=False) before calling: only trainable ones get an optimizer
-        (`optimizer` defaults to model.configure_optimizer over exactly those) and gradients;
-      * forward_kwargs: extra inputs of model.forward (prompt, prefix, mod): a dict, or a function of
-        the micro-batch's input dict (e.g. the L2M pool selects its modulators from the states);
-      * extra_loss(model, batch, pred) -> a scalar added to the action loss (e.g. L2M's key term);
-      * eval_tasks / eval_targets / act_kwargs: what `evaluate` runs (default: the training tasks).
+      * freeze parameters (requires_grad=False) before calling: the optimizer gets exactly the
+        trainable ones (`MDDT.configure_optimizer`, which decays only the trunk's matmul weights);
+      * method: None (the plain MDDT) or a method of model.py, attached to the model (so it trains,
+        checkpoints and moves with it), called `kwargs, aux = method(model, batch, task)` on every
+        micro-batch: kwargs go to model.forward (prompt, prefix, mod), aux["loss"] is added to the
+        action loss (the pools' key term, EWC's penalty), aux["idx"] are the pools' selected keys,
+        counted for eq. 3. task: (B,) each sample's index into eval_tasks (L2M-oracle routes by it);
+      * record: what the checkpoint records about the run beside the loop settings (e.g. its stage);
+      * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks).
     Under torchrun `model` is wrapped in DistributedDataParallel here.
 
     Every process draws the same global batch from the same data RNG and takes its slice, and every
     micro-batch's loss is weighted by its share of the batch's valid action tokens, so 1 process, N
-    processes and any --grad-accum compute the same update (up to float rounding; dropout masks differ).
+    processes and any --grad-accum compute the same update (up to float rounding; dropout differs).
     """
     rank, world, device = distributed()
-    out = Path(cfg.out)
+    out = Path(out)
     ckpt_path, metrics_path = out / "ckpt.pt", out / "metrics.jsonl"
     tasks = list(datasets)
     per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
     if rem or per_rank == 0:
-        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of processes x "
-                                f"--grad-accum = {world} x {cfg.grad_accum}")
+        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the processes "
+                                f"({world}) times --grad-accum ({cfg.grad_accum})")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     bf16 = cfg.bf16 and bf16_available(device)
     model.to(device)
     raw = model  # the MDDT itself, for loss/act/state_dict; `model` may become its DDP wrapper
-    optimizer = optimizer or raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
+    optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
     data_rng = np.random.default_rng(cfg.seed)  # the same stream on every rank: the same global batch
     torch.manual_seed(cfg.seed + rank)          # dropout: each rank its own masks
+    eval_tasks = eval_tasks or tasks
+    eval_targets = eval_targets or datasets
+    # each training task's index into eval_tasks: the `task` a method sees (L2M-oracle's modulator)
+    task_ids = torch.tensor([eval_tasks.index(t) if t in eval_tasks else i for i, t in enumerate(tasks)])
+    stage = record is not None  # a stage's run (it has a config.json), not one task of a sequence
+    record = {**(record or {}), "train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
+              "tasks": tasks}
     step = 0
     if ckpt_path.exists():
         if not resume:
             raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, or a new --out")
         ckpt = collect.read_checkpoint(ckpt_path, device)
-        check_compatible(ckpt, cfg, raw, tasks, ckpt_path)
+        check_compatible(ckpt["config"], record, ckpt_path)
         raw.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step = ckpt["step"]
@@ -372,35 +417,34 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
                 torch.cuda.set_rng_state(cuda_state.cpu(), device)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        # keep only what the checkpoint has seen: a killed run may have logged steps past its checkpoint
-        old = metrics_path.read_text().splitlines() if metrics_path.exists() else []
-        metrics_path.write_text("".join(l + "\n" for l in old if l.strip() and json.loads(l)["step"] <= step))
-        collect.write_json(out / "config.json", {"train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
-                                          "tasks": tasks, "world_size": world, "bf16": bf16})
+        # keep only what the checkpoint has seen: a killed run may have logged steps past its
+        # checkpoint, and a kill during a write leaves a torn last line
+        kept = [l for l in _json_lines(metrics_path) if json.loads(l)["step"] <= step]
+        collect.atomic_write(metrics_path, lambda tmp: Path(tmp).write_text("".join(kept)))
+        if stage:
+            collect.write_json(out / "config.json", {**record, "world_size": world, "bf16": bf16})
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(model, [device] if device.type == "cuda" else None)
-    eval_tasks = eval_tasks or tasks
-    eval_targets = eval_targets or datasets
     params = [p for g in optimizer.param_groups for p in g["params"]]
 
-    def action_loss(mb, kw):  # -> (loss, pred): the MDDT's action cross-entropy on one micro-batch
+    def action_loss(mb, kw):  # -> the action loss (CE, or MSE for the DT) on one micro-batch
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             pred = model(**mb, **kw)
-        return raw.loss(pred.float(), mb["actions"], mb["act_mask"]), pred
+        return raw.loss(pred.float(), mb["actions"], mb["act_mask"])
     # compile the plain MDDT step (pre-training, full fine-tuning); the methods' hooks change per batch
-    if cfg.compile and forward_kwargs is None:
+    if cfg.compile and method is None:
         action_loss = torch.compile(action_loss, dynamic=False)
 
-    def log(record):
+    def log(entry):
         if rank == 0:
             with open(metrics_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
+                f.write(json.dumps(entry) + "\n")
 
     def run_eval():
         ev = None
         if rank == 0 and cfg.eval_episodes > 0:
-            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET, device,
-                          bf16, act_kwargs, label=f"eval @ {step}")
+            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET,
+                          device, bf16, method, label=f"eval @ {step}")
             ev["step"] = step
             log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
             collect.write_json(out / "eval.json", ev)
@@ -408,61 +452,67 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
         return ev
 
     def checkpoint():
-        save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, cfg, tasks, rank, world, device)
+        save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, record, rank, world, device)
 
     stop = {"signal": False}  # SIGTERM: finish the update, checkpoint, exit
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(signal=True))
-    progress = collect.Progress(cfg.steps, "train") if rank == 0 else None
-    tokens_per_step = cfg.batch_size * cfg.context * M.TOKENS_PER_STEP
+    progress = collect.Progress(cfg.steps, f"train {out.name}") if rank == 0 else None
+    context = raw.cfg.context
+    tokens_per_step = cfg.batch_size * context * raw.cfg.tokens_per_step
     window_loss, window_steps, t_log = 0.0, 0, time.time()
     model.train()
     try:
         while step < cfg.steps:
+            # 1) the learning rate of this step, one global batch
             lr = lr_at(step, cfg)
             for g in optimizer.param_groups:
                 g["lr"] = lr
-            batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, cfg.context, data_rng)
-            n_valid = float((batch["act_dim"] * cfg.context).sum())  # action tokens with a loss, whole batch
-            stats = torch.zeros(2, device=device)                    # action loss, extra loss
+            batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, context, data_rng)
+            n_valid = float((batch["act_dim"] * context).sum())  # action tokens with a loss, whole batch
+            stats = torch.zeros(2, device=device)                # action loss, the method's aux loss
+            # 2) forward and backward over this rank's micro-batches
             for a in range(cfg.grad_accum):
                 i = rank * cfg.grad_accum + a
                 part = {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
                 mb = to_tensors(part, device)
-                kw = forward_kwargs(mb) if callable(forward_kwargs) else (forward_kwargs or {})
+                kw, aux = method(raw, mb, task_ids[part["task"]].to(device)) if method else ({}, {})
+                if "idx" in aux:  # the pools count their selections while training (eq. 3)
+                    method.update_counts(aux["idx"])
                 sync = a == cfg.grad_accum - 1 or world == 1
                 with (nullcontext() if sync else model.no_sync()):
-                    loss, pred = action_loss(mb, kw)
+                    loss = action_loss(mb, kw)
                     # this micro-batch's share of the global mean; DDP averages over ranks, hence * world
-                    w = float(part["act_dim"].sum()) * cfg.context / n_valid
+                    w = float(part["act_dim"].sum()) * context / n_valid
                     total = loss * w * world
                     stats[0] += loss.detach() * w
-                    if extra_loss is not None:
-                        extra = extra_loss(raw, mb, pred)
-                        total = total + extra / cfg.grad_accum
-                        stats[1] += extra.detach() / (cfg.grad_accum * world)
+                    if "loss" in aux:
+                        total = total + aux["loss"] / cfg.grad_accum
+                        stats[1] += aux["loss"].detach() / (cfg.grad_accum * world)
                     total.backward()
             if world > 1:
                 dist.all_reduce(stats)
+            # 3) clip, refuse a non-finite loss before it touches the weights, update
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             loss_value, grad_value = float(stats.sum()), float(grad_norm)
-            if not (math.isfinite(loss_value) and math.isfinite(grad_value)):  # before the update touches weights
+            if not (math.isfinite(loss_value) and math.isfinite(grad_value)):
                 bad = loss_value if not math.isfinite(loss_value) else grad_value
                 what = "loss" if not math.isfinite(loss_value) else "gradient norm"
-                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} at step {step + 1}; "
-                                        "lower --lr or check the data (the last checkpoint is untouched)")
+                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} at step "
+                                        f"{step + 1}; lower --lr or check the data (the last checkpoint "
+                                        "is untouched)")
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
             window_loss, window_steps = window_loss + loss_value, window_steps + 1
-
+            # 4) log, evaluate, checkpoint
             if step % cfg.log_every == 0 or step == cfg.steps:
                 dt = time.time() - t_log
-                record = {"step": step, "loss": window_loss / window_steps, "lr": lr, "grad_norm": grad_value,
-                          "tokens_per_s": round(tokens_per_step * window_steps / dt),
-                          "steps_per_s": round(window_steps / dt, 3)}
-                if extra_loss is not None:
-                    record["extra_loss"] = float(stats[1])
-                log(record)
+                entry = {"step": step, "loss": window_loss / window_steps, "lr": lr,
+                         "grad_norm": grad_value, "tokens_per_s": round(tokens_per_step * window_steps / dt),
+                         "steps_per_s": round(window_steps / dt, 3)}
+                if method is not None:
+                    entry["aux_loss"] = float(stats[1])
+                log(entry)
                 window_loss, window_steps, t_log = 0.0, 0, time.time()
             if progress:
                 progress.update(step, f"loss {loss_value:.4f} lr {lr:.2e}")
@@ -472,20 +522,34 @@ def train(model, datasets: dict, cfg: TrainConfig, *, optimizer=None, forward_kw
                 run_eval()
                 t_log = time.time()
             if world > 1:  # every rank must stop at the same update, as they all write the checkpoint
-                flag = torch.tensor([float(stop["signal"])], device=device)
-                dist.all_reduce(flag)
-                stop["signal"] = bool(flag.item())
+                stopping = torch.tensor([float(stop["signal"])], device=device)
+                dist.all_reduce(stopping)
+                stop["signal"] = bool(stopping.item())
             if step % cfg.ckpt_every == 0 or evaluate_now or stop["signal"] or step == cfg.steps:
                 checkpoint()
             if stop["signal"]:
-                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, continue with --resume")
+                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, continue "
+                              "with --resume")
     finally:
         signal.signal(signal.SIGTERM, previous)
     # the end (also of a resumed, finished run): evaluate unless the last evaluation is of this step
     done = out / "eval.json"
-    if rank == 0 and done.exists() and json.loads(done.read_text()).get("step") == step:
-        return json.loads(done.read_text())
+    if rank == 0 and done.exists() and collect.read_json(done).get("step") == step:
+        return collect.read_json(done)
     return run_eval()
+
+
+def _json_lines(path: Path) -> list[str]:
+    """The complete JSON lines of a .jsonl file; a torn last line (a kill mid-write) is dropped."""
+    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
+    good = []
+    for line in lines:
+        try:
+            json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        good.append(line if line.endswith("\n") else line + "\n")
+    return good
 
 
 def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
@@ -503,14 +567,14 @@ def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
     return mean.astype(np.float32), np.sqrt(np.maximum(sq - mean ** 2, 0)).astype(np.float32)
 
 
-def build_model(cfg: TrainConfig, datasets: dict) -> M.MDDT:
-    """A fresh MDDT of cfg's size, seeded by cfg.seed (the same initial weights on every rank); with
-    cfg.state_norm its state scale comes from the training data."""
-    torch.manual_seed(cfg.seed)
-    net = M.MDDT(M.config_for(cfg.model_size, dropout=cfg.dropout, context=cfg.context,
-                              action_head=cfg.action_head, embed_ln=cfg.embed_ln,
-                              history_drop=cfg.history_drop))
-    if cfg.state_norm:
+def build_model(run: PretrainConfig, datasets: dict, seed: int = 0) -> M.MDDT:
+    """A fresh MDDT of run.model_size, seeded by `seed` (the same initial weights on every rank); with
+    run.state_norm its state scale comes from the training data."""
+    torch.manual_seed(seed)
+    net = M.MDDT(M.config_for(run.model_size, dropout=run.dropout, context=run.context,
+                              action_head=run.action_head, embed_ln=run.embed_ln,
+                              history_drop=run.history_drop))
+    if run.state_norm:
         net.set_state_norm(*state_stats(list(datasets.values())))
     return net
 
@@ -518,9 +582,12 @@ def build_model(cfg: TrainConfig, datasets: dict) -> M.MDDT:
 def load_pretrained(path, device="cpu") -> M.MDDT:
     """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of `export_weights`)."""
     ckpt = collect.read_checkpoint(path, device)
-    if "config" not in ckpt or "model" not in ckpt.get("config", {}):
-        raise collect.UserError(f"{path}: not a pre-training checkpoint (made by pretrain.py): pass "
-                                "runs/<preset>/pretrain/ckpt.pt or its export")
+    config = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else {}
+    stage = config.get("stage", "pretrain") if "model" in config and "model" in ckpt else None
+    if stage != "pretrain":
+        what = f"a {stage} checkpoint" if stage else "not a checkpoint of pretrain.py"
+        raise collect.UserError(f"{path}: {what}, not a pre-trained MDDT; pass "
+                                "runs/<preset>/pretrain/ckpt.pt or an export of it")
     return M.from_checkpoint(ckpt).to(device)
 
 
@@ -541,55 +608,89 @@ def export_weights(ckpt_path, out_path) -> str:
 
 # ----------------------------------------------------------------------------------------------------
 
-def add_config_flags(parser, cls, types=None, choices=None) -> None:
-    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x), default None = not given.
+def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> None:
+    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x); its help shows the default
+    and each preset's value. argparse's default is None = not given (so presets can fill it in).
     types: field -> type where the default (None) does not tell it; choices: field -> allowed values."""
     types, choices = types or {}, choices or {}
     for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
+        name = "--" + f.name.replace("_", "-")
         kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
-        help = f.metadata.get("help")
+        by_preset = ", ".join(f"{p} {v[f.name]}" for p, v in presets.items() if f.name in v)
+        help = f"{f.metadata['help']} (default {f.default}" + (f"; {by_preset})" if by_preset else ")")
+        help = help.replace("%", "%%")
         if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help)
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=help)
         else:
-            parser.add_argument(flag, type=kind, default=None, choices=choices.get(f.name), help=help)
+            parser.add_argument(name, type=kind, default=None, choices=choices.get(f.name), help=help)
 
 
-def config_values(args, cls, preset: dict) -> dict:
-    """dataclass defaults < preset < the flags that were given."""
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name) is not None}
-    return {**preset, **given}
+def make_config(cls, args, preset: dict):
+    """dataclass defaults < preset < the flags that were given; a value below a field's `low` is one
+    UserError naming its flag."""
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+             if getattr(args, f.name, None) is not None}
+    cfg = cls(**{k: v for k, v in {**preset, **given}.items() if k in cls.__dataclass_fields__})
+    for f in dataclasses.fields(cls):
+        value, low = getattr(cfg, f.name), f.metadata.get("low")
+        if low is not None and value is not None and value < low:
+            raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, not {value}")
+    return cfg
 
 
-def parse_config(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    """dataclass defaults < --preset < flags. Every TrainConfig field is a --flag (bools: --x / --no-x)."""
+def add_preset_flag(parser, presets: dict, what: str) -> None:
+    parser.add_argument("--preset", choices=list(presets), default=DEFAULT_PRESET,
+                        help=f"{what}; data/<preset> and runs/<preset>/... are the default paths "
+                             "(default %(default)s)")
+
+
+def writable_folder(path) -> Path:
+    """`path`, once known to be a folder this process can make or write into; else one UserError. Checked
+    before any work, so a bad --out never costs a run; nothing is created here."""
+    path, probe = Path(path), Path(path)
+    while not probe.exists() and probe != probe.parent:  # the nearest part of the path that exists
+        probe = probe.parent
+    if not probe.is_dir():
+        raise collect.UserError(f"--out {path}: {probe} is a file, not a folder; pass a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise collect.UserError(f"--out {path}: {probe} is not writable; pass a folder you can write")
+    return path
+
+
+def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
+    """dataclass defaults < --preset < flags. Every PretrainConfig and TrainConfig field is a --flag."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", choices=list(PRESETS), help="tiny: seconds, for tests; small: ~1 h on a "
-                   "2-core CPU; paper: the paper's settings (the defaults)")
+    add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; paper: the "
+                                "paper's settings (the dataclass defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
-    add_config_flags(p, TrainConfig, choices={"model_size": list(M.SIZES), "action_head": ["ce", "mse"]})
+    add_config_flags(p, PretrainConfig, PRESETS,
+                     choices={"model_size": list(M.SIZES), "action_head": ["ce", "mse"]})
+    add_config_flags(p, TrainConfig, PRESETS)
     args = p.parse_args(argv)
-    values = config_values(args, TrainConfig, PRESETS.get(args.preset, {}))
-    if args.preset:  # --preset P: data in data/P, the run in runs/P/pretrain (as finetune.py and continual.py)
-        values.setdefault("data", f"data/{args.preset}")
-        values.setdefault("out", f"runs/{args.preset}/pretrain")
+    preset = PRESETS[args.preset]
+    run, loop = make_config(PretrainConfig, args, preset), make_config(TrainConfig, args, preset)
+    run.data = run.data or f"data/{args.preset}"
+    run.out = run.out or f"runs/{args.preset}/pretrain"
     if args.tasks and args.suite is None:  # --tasks replaces the default suite
-        values["suite"] = None
-    return TrainConfig(**values), args
+        run.suite = None
+    return run, loop, args
 
 
 def main(argv=None):
-    cfg, args = parse_config(argv)
-    tasks = collect.resolve_tasks(cfg.suite, cfg.tasks)
-    datasets = load_datasets(tasks, cfg.data, cfg.suite)
-    net = build_model(cfg, datasets)
+    run, loop, args = parse_config(argv)
+    tasks = collect.resolve_tasks(run.suite, run.tasks)
     rank = int(os.environ.get("RANK", 0))
     if rank == 0:
+        writable_folder(run.out)
+    datasets = load_datasets(tasks, run.data, run.suite, args.preset)
+    net = build_model(run, datasets, loop.seed)
+    if rank == 0:
         print(f"pretrain: {M.n_params(net) / 1e6:.2f}M parameters, {len(tasks)} tasks, "
-              f"{sum(len(d) for d in datasets.values()):,} transitions -> {cfg.out}", file=sys.stderr)
-    ev = train(net, datasets, cfg, resume=args.resume)
+              f"{sum(len(d) for d in datasets.values()):,} transitions -> {run.out}", file=sys.stderr)
+    record = {"stage": "pretrain", "run": dataclasses.asdict(run)}
+    ev = train(net, None, datasets, loop, run.out, record=record, resume=args.resume)
     if ev is not None and rank == 0:
-        print(f"final: {summary(ev)} -> {Path(cfg.out) / 'eval.json'}")
+        print(f"final: {summary(ev)} -> {Path(run.out) / 'eval.json'}")
     if dist.is_initialized():
         dist.barrier()  # the other ranks wait for rank 0's final evaluation
         dist.destroy_process_group()

@@ -1,4 +1,6 @@
-"""Environments, the dataset format, the importer and collect.py's command line, all on the real simulators."""
+"""Environments, the dataset format, the importer and collect.py's command line, all on the real
+simulators."""
+import dataclasses
 import json
 import os
 import pickle
@@ -10,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 import collect
 from collect import UserError
@@ -18,27 +21,28 @@ ROOT = Path(__file__).resolve().parents[1]
 # The paper's table of DMControl state / action dims (appendix 'Environments').
 PAPER_DMC_DIMS = {
     "cartpole-balance": (5, 1), "finger-turn_easy": (12, 2), "finger-turn_hard": (12, 2),
-    "fish-upright": (21, 5), "hopper-stand": (15, 4), "pendulum-swingup": (3, 1), "point_mass-easy": (4, 2),
-    "reacher-hard": (6, 2), "walker-run": (24, 6), "walker-stand": (24, 6), "ball_in_cup-catch": (8, 2),
-    "cartpole-swingup": (5, 1), "cheetah-run": (17, 6), "finger-spin": (9, 2), "reacher-easy": (6, 2),
-    "walker-walk": (24, 6),
+    "fish-upright": (21, 5), "hopper-stand": (15, 4), "pendulum-swingup": (3, 1),
+    "point_mass-easy": (4, 2), "reacher-hard": (6, 2), "walker-run": (24, 6),
+    "walker-stand": (24, 6), "ball_in_cup-catch": (8, 2), "cartpole-swingup": (5, 1),
+    "cheetah-run": (17, 6), "finger-spin": (9, 2), "reacher-easy": (6, 2), "walker-walk": (24, 6),
 }
 
 
 def run_cli(*args, timeout=120):
-    return subprocess.run([sys.executable, str(ROOT / "collect.py"), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run([sys.executable, str(ROOT / "collect.py"), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
 
 
 def test_suites_and_names():
     assert len(collect.SUITES["mt40"]) == 40 and len(collect.SUITES["cw10"]) == 10
     assert len(set(collect.SUITES["mt50"])) == 50 and len(collect.SUITES["dmc16"]) == 16
-    assert collect.SUITES["cw10"][0] == "hammer-v3" and collect.SUITES["cw10"][-1] == "peg-unplug-side-v3"
+    cw10 = collect.SUITES["cw10"]
+    assert cw10[0] == "hammer-v3" and cw10[-1] == "peg-unplug-side-v3"
     for name in ("hammer", "hammer-v2", "hammer-v3", "HAMMER_V2"):
         assert collect.canonical_task(name) == "hammer-v3"
     assert collect.canonical_task("cartpole_balance") == "cartpole-balance"
     assert collect.canonical_task("finger_turn_easy") == "finger-turn_easy"
-    assert collect.resolve_tasks(suite="dmc6+cw10") == collect.SUITES["dmc6"] + collect.SUITES["cw10"]
+    assert collect.resolve_tasks(suite="dmc6+cw10") == collect.SUITES["dmc6"] + cw10
     with pytest.raises(UserError, match="valid tasks: .*hammer-v3.*cheetah-run"):
         collect.canonical_task("hamer")
     with pytest.raises(UserError, match="valid suites"):
@@ -67,7 +71,8 @@ def test_metaworld_goal_is_observed_and_moves():
     env = collect.make_env("reach-v3", seed=0)
     goals = [env.reset()[0][36:39].copy() for _ in range(3)]
     obs, *_ = env.step(np.zeros(4))
-    assert np.allclose(obs[36:39], goals[-1]) and np.abs(goals[-1]).sum() > 0  # not zeroed after a step
+    # not zeroed after a step
+    assert np.allclose(obs[36:39], goals[-1]) and np.abs(goals[-1]).sum() > 0
     assert not np.allclose(goals[0], goals[1])
     # same seed, same goals
     assert np.allclose(collect.make_env("reach-v3", seed=0).reset()[0][36:39], goals[0])
@@ -88,7 +93,8 @@ def test_episode_lengths_and_vecenv():
 
 def test_success_is_the_flag_at_the_last_step():
     """The authors' success: info['success'] at the episode's last step; success_any: at any step.
-    Two reach episodes: the expert throughout, and the expert for 100 steps, then the hand driven away."""
+    Two reach episodes: the expert throughout, and the expert for 100 steps, then the hand driven
+    away."""
     from metaworld.policies import ENV_POLICY_MAP
     vec = collect.VecEnv(["reach-v3", "reach-v3"], seed=3)
     obs, expert, t = vec.reset(), ENV_POLICY_MAP["reach-v3"](), 0
@@ -104,8 +110,8 @@ def test_success_is_the_flag_at_the_last_step():
 
 
 def test_scripted_schedule_falls_over_the_first_fraction():
-    """noise_frac 0.25 of 8 episodes: episode 0 is random, episode 1 onwards the expert's alone, so from
-    there the data equals a noise-free collection's (the same object and goal positions)."""
+    """noise_frac 0.25 of 8 episodes: episode 0 is random, episode 1 onwards the expert's alone, so
+    from there the data equals a noise-free collection's (the same object and goal positions)."""
     noisy, info = collect.collect_scripted("reach-v3", episodes=8, seed=0, noise_frac=0.25)
     clean, _ = collect.collect_scripted("reach-v3", episodes=8, seed=0, noise_start=0.0)
     a, b = noisy["actions"].reshape(8, 200, 4), clean["actions"].reshape(8, 200, 4)
@@ -142,8 +148,8 @@ def test_dataset_roundtrip_and_windows(tmp_path):
                                              b["states"][i, 0, list(ds.spec.state_index)]), 1))[0]
     e = (start // 1000 + 1) * 1000
     assert start % 1000 == ep
-    np.testing.assert_allclose(b["rtg"][i], [data["rewards"][s:e].sum() / 100 for s in range(start, start + 5)],
-                               rtol=1e-5)
+    rtg = [data["rewards"][s:e].sum() / 100 for s in range(start, start + 5)]
+    np.testing.assert_allclose(b["rtg"][i], rtg, rtol=1e-5)
     np.testing.assert_allclose(b["rewards"][i], data["rewards"][start:start + 5] / 100, rtol=1e-6)
     assert np.all(b["actions"][..., 1:] == 0) and np.all(b["act_dim"] == 1)
 
@@ -214,7 +220,8 @@ def test_import_the_authors_layouts(tmp_path):
     assert collect.normalized_score("cartpole-balance", mean, cp.meta) == pytest.approx(1.0)
     assert collect.normalized_score("cartpole-balance", rnd, cp.meta) == pytest.approx(0.0)
     # our own data normalizes with the dataset's mean return
-    assert collect.normalized_score("cartpole-balance", 600.0, {"collector": "sac", "return_mean": 600.0}) == 1.0
+    ours = {"collector": "sac", "return_mean": 600.0}
+    assert collect.normalized_score("cartpole-balance", 600.0, ours) == 1.0
 
 
 def test_pickle_needs_the_flag(tmp_path):
@@ -231,25 +238,115 @@ def test_pickle_needs_the_flag(tmp_path):
     assert len(collect.load_dataset(tmp_path / "data" / "metaworld" / "push-v3")) == 400
 
 
+def _sac_state(out, task, step, **cfg):
+    """A SAC resume state as a killed `collect.py --policy sac` leaves it (only what is checked)."""
+    spec = collect.task_spec(task)
+    path = out / spec.domain / f".{spec.name}.partial" / "sac_state.pt"
+    path.parent.mkdir(parents=True)
+    config = dataclasses.asdict(collect.SACConfig.dmcontrol(**cfg))
+    torch.save({"step": step, "agent": {"config": config}}, path)
+    return path
+
+
 def test_cli_bad_input_is_one_line(tmp_path):
+    """Each bad input ends before any collection work as one line (exit code 2, no traceback) and
+    leaves nothing behind: OUT is not even created."""
     path, _ = _write_random(tmp_path / "data")
     (path / "observations.npy").write_bytes((path / "observations.npy").read_bytes()[:1000])
+    out, file = str(tmp_path / "out"), tmp_path / "a-file"
+    file.write_text("not a folder")
+    (tmp_path / "src" / "hammer-v2").mkdir(parents=True)
+    (tmp_path / "src" / "hammer-v2" / "0.npz").write_bytes(b"PK\x03\x04 truncated")
+    torn = _sac_state(tmp_path / "torn", "pendulum-swingup", 1000)
+    torn.write_bytes(torn.read_bytes()[:50])
+    small = _sac_state(tmp_path / "small", "pendulum-swingup", 5000, hidden=256)
+    sac = ["--tasks", "pendulum-swingup", "--policy", "sac", "--no-compile"]
     cases = [
-        (["--tasks", "hamer", "--out", str(tmp_path)], "valid tasks"),
+        (["--tasks", "reach", "--policy", "random", "--episodes", "0", "--out", out],
+         "--episodes must be at least 1, got 0"),
+        (["--tasks", "reach", "--episodes", "-3", "--out", out], "--episodes must be at least 1"),
+        ([*sac, "--steps", "0", "--out", out], "--steps must be at least 1, got 0"),
+        ([*sac, "--steps", "-5", "--out", out], "--steps must be at least 1"),
+        ([*sac, "--ckpt-every", "-1", "--out", out], "--ckpt-every must be at least 0"),
+        ([*sac, "--eval-every", "-1", "--out", out], "--eval-every must be at least 0"),
+        ([*sac, "--eval-episodes", "-2", "--out", out], "--eval-episodes must be at least 1"),
+        (["--tasks", ",", "--out", out], "--tasks ',' names no task"),
+        (["--tasks", "reach", "--noise-start", "1.5", "--out", out], "--noise-start must be in"),
+        (["--tasks", "reach", "--seed", "-1", "--out", out], "--seed must be at least 0"),
+        (["--tasks", "reach", "--episodes", "ten", "--out", out], "invalid int value: 'ten'"),
+        (["--tasks", "reach", "--preset", "huge", "--out", out], "invalid choice: 'huge'"),
+        (["--tasks", "reach", "--out", str(file)], "is a file, not a folder"),
+        (["--tasks", "reach", "--out", str(file / "data")], f"{file} is a file, not a folder"),
+        (["--import", str(tmp_path / "src"), "--out", str(file)], "is a file, not a folder"),
+        (["--tasks", "hamer", "--out", out], "valid tasks"),
+        (["--suite", "mt41", "--out", out], "valid suites"),
+        (["--out", out], "give exactly one of --suite and --tasks"),
+        (["--tasks", "cheetah-run", "--policy", "scripted", "--out", out], "Meta-World only"),
         (["--check", "--out", str(tmp_path / "nothing")], "no datasets found"),
-        (["--import", str(tmp_path / "missing"), "--out", str(tmp_path)], "no such file"),
         (["--check", "--out", str(tmp_path / "data")], "observations.npy: unreadable or truncated"),
-        (["--tasks", "cheetah-run", "--policy", "scripted", "--out", str(tmp_path)], "Meta-World only"),
+        (["--import", str(tmp_path / "missing"), "--out", out], "no such file"),
+        (["--import", str(tmp_path / "src"), "--out", out], "0.npz: unreadable"),
+        ([*sac, "--out", str(tmp_path / "torn")], "unreadable SAC resume state"),
+        ([*sac, "--preset", "paper", "--out", str(tmp_path / "small")],
+         "saved by a run with other settings (hidden=256, now 1024)"),
+        ([*sac, "--steps", "2000", "--out", str(tmp_path / "small")],
+         f"at step 5000, past --steps 2000; give --steps 5000 or more, or delete {small.parent}"),
     ]
+    read_only = tmp_path / "read-only"
+    read_only.mkdir(mode=0o555)
+    if os.access(read_only, os.W_OK):   # root writes into any folder, but not into procfs's
+        read_only = Path("/proc/1")
+    if read_only.is_dir() and not os.access(read_only, os.W_OK):
+        cases.append((["--tasks", "reach", "--out", str(read_only / "data")], "is not writable"))
     for args, msg in cases:
         r = run_cli(*args)
-        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr)
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and msg in lines[0], (args, r.stderr)
+        assert lines[0].startswith("error: ") and "Traceback" not in r.stderr
+        assert "weights_only" not in r.stderr   # torch's advice to unpickle: never passed on
+    assert not (tmp_path / "out").exists() and file.read_text() == "not a folder"
+
+
+def test_collect_keeps_live_tmp_folders_and_check_ignores_them(tmp_path):
+    """`.<task>.tmp-<pid>` folders are datasets being written: a live collector's stay, a dead
+    one's are removed at start, and --check counts neither as a dataset (even with a meta.json,
+    as a kill between writing it and the rename leaves it)."""
+    out = tmp_path / "data"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live_tmp = out / "metaworld" / f".push-v3.tmp-{os.getpid()}"
+    dead_tmp = out / "metaworld" / f".push-v3.tmp-{dead.pid}"
+    for d in (live_tmp, dead_tmp):
+        d.mkdir(parents=True)
+        (d / "meta.json").write_text('{"task": "push-v3"}')
+    r = run_cli("--check", "--out", str(out))
+    assert r.returncode == 2 and "no datasets found" in r.stderr, r.stderr
+    r = run_cli("--tasks", "reach", "--policy", "random", "--episodes", "1", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert live_tmp.exists() and not dead_tmp.exists()
+    r = run_cli("--check", "--out", str(out))
+    assert r.returncode == 0 and "| reach-v3 | 1 | 200 |" in r.stdout and "push" not in r.stdout
+
+
+def test_flags_have_help_and_defaults_and_out_follows_preset(tmp_path, monkeypatch):
+    """--preset means what it means in the other stages: default small, data in data/<preset>."""
+    p = collect.make_parser()
+    shown = collect.HelpFormatter("collect.py")
+    for action in p._actions:
+        assert action.help, action.option_strings
+        if action.default is not None and action.dest != "help":
+            assert "%(default)" in shown._get_help_string(action), action.option_strings
+    assert p.parse_args([]).preset == "small" and "data/<preset>" in p.format_help()
+    monkeypatch.chdir(tmp_path)   # (relative data/<preset> resolves here, not in the repository)
+    for argv, root in (([], "data/small"), (["--preset", "paper"], "data/paper")):
+        with pytest.raises(UserError, match=f"^{root}: no datasets found"):
+            collect.main(["--check", *argv])
 
 
 def test_cli_collects_skips_and_survives_a_kill(tmp_path):
     out = tmp_path / "data"
-    r = run_cli("--tasks", "reach,pendulum-swingup", "--policy", "random", "--episodes", "2", "--out", str(out))
+    r = run_cli("--tasks", "reach,pendulum-swingup", "--policy", "random", "--episodes", "2",
+                "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "| reach-v3 | 2 | 400 |" in r.stdout and "| pendulum-swingup | 2 | 2000 |" in r.stdout
     stamp = (out / "metaworld" / "reach-v3" / "meta.json").stat().st_mtime
@@ -257,8 +354,9 @@ def test_cli_collects_skips_and_survives_a_kill(tmp_path):
     assert "complete, skipped" in r.stderr
     assert (out / "metaworld" / "reach-v3" / "meta.json").stat().st_mtime == stamp
     # a killed run leaves no complete-looking folder
-    p = subprocess.Popen([sys.executable, str(ROOT / "collect.py"), "--tasks", "walker-walk", "--policy", "random",
-                          "--episodes", "500", "--out", str(out)], cwd=ROOT, stderr=subprocess.PIPE)
+    p = subprocess.Popen([sys.executable, str(ROOT / "collect.py"), "--tasks", "walker-walk",
+                          "--policy", "random", "--episodes", "500", "--out", str(out)], cwd=ROOT,
+                         stderr=subprocess.PIPE)
     time.sleep(4)
     p.send_signal(signal.SIGKILL)
     p.wait()

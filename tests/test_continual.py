@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -71,39 +72,54 @@ def test_l2m_counts_freeze_after_each_task(base, tmp_path):
     assert s2["peft.counts"].sum() == 2 * cfg.steps * cfg.batch_size
 
 
+def penalty(net):
+    return float(net.anchor(net, None)[1]["loss"].detach())
+
+
 def test_ewc_fisher_and_penalty(base):
+    """The authors' EWC: the last task's Fisher (mean squared gradient, dropout on) and anchor, and
+    the penalty lambda * F * (theta - theta*)^2 without a 1/2."""
     data, ckpt = base
     net = pretrain.load_pretrained(ckpt)
     continual.prepare("ewc", net, tiny_cfg(), SEQ)
-    assert float(net.anchor.penalty(net).detach()) == 0.0  # inactive before the first task
+    assert net.cfg.dropout > 0 and penalty(net) == 0.0  # inactive before the first task
     ds = collect.load_dataset(data / "metaworld" / "reach-v3")
-    net.anchor.consolidate(net, ds, 3, 8, "cpu", np.random.default_rng(1))
-    assert float(net.anchor.penalty(net).detach()) == 0.0  # zero at the anchor
-    # the Fisher is the mean squared gradient over the same minibatches
-    rng, grads = np.random.default_rng(1), []
-    net.eval()
-    for _ in range(3):
-        mb = pretrain.to_tensors(ds.sample(8, 5, rng), "cpu")
-        net.zero_grad()
-        net.loss(net(**mb), mb["actions"], mb["act_mask"]).backward()
-        grads.append(net.head.weight.grad.clone())
+
+    def fisher_of_head(seed):  # the same minibatches and dropout masks as consolidate(seed)
+        rng, grads = np.random.default_rng(seed), []
+        torch.manual_seed(seed)
+        net.train()
+        for _ in range(3):
+            mb = pretrain.to_tensors(ds.sample(8, 5, rng), "cpu")
+            net.zero_grad()
+            net.loss(net(**mb), mb["actions"], mb["act_mask"]).backward()
+            grads.append(net.head.weight.grad.clone())
+        return torch.stack(grads).pow(2).mean(0)
     i = net.anchor.names.index("head.weight")
-    expected = torch.stack(grads).pow(2).mean(0)
+    expected = fisher_of_head(1)
+    net.anchor.consolidate(net, ds, 3, 8, "cpu", seed=1)
+    assert penalty(net) == 0.0  # zero at the anchor
     torch.testing.assert_close(getattr(net.anchor, f"fisher{i}"), expected, rtol=1e-5, atol=1e-12)
     with torch.no_grad():
         net.head.weight.add_(0.1)
-    manual = 0.5 * net.anchor.lam * (expected * 0.1 ** 2).sum()
-    assert float(net.anchor.penalty(net).detach()) == pytest.approx(float(manual), rel=1e-4)
+    assert penalty(net) == pytest.approx(float(net.anchor.lam * (expected * 0.1 ** 2).sum()), rel=1e-4)
+    # a second task replaces the Fisher and the anchor: the penalty does not grow with the tasks
+    expected = fisher_of_head(2)
+    net.anchor.consolidate(net, ds, 3, 8, "cpu", seed=2)
+    torch.testing.assert_close(getattr(net.anchor, f"fisher{i}"), expected, rtol=1e-5, atol=1e-12)
+    assert penalty(net) == 0.0
+    net.eval()
+    assert net.anchor(net, None) == ({}, {})  # acting: no penalty computed
 
 
 def test_l2_penalty_is_plain_distance(base):
     data, ckpt = base
     net = pretrain.load_pretrained(ckpt)
     continual.prepare("l2", net, tiny_cfg(ewc_lambda=2.0), SEQ)
-    net.anchor.consolidate(net, None, 0, 0, "cpu", None)
+    net.anchor.consolidate(net, None, 0, 0, "cpu", seed=0)
     with torch.no_grad():
         net.head.bias.add_(1.0)
-    assert float(net.anchor.penalty(net).detach()) == pytest.approx(0.5 * 2.0 * net.head.bias.numel())
+    assert penalty(net) == pytest.approx(2.0 * net.head.bias.numel())
 
 
 def test_forgetting_on_a_hand_made_matrix():
@@ -116,7 +132,8 @@ def test_forgetting_on_a_hand_made_matrix():
 def test_cli_defaults_and_bad_input(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--method", "l2m", "--suite", "dmc6",
                         "--pretrained", str(tmp_path / "none.pt")], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 2 and "no pre-trained checkpoint" in r.stderr and "reproduce.sh" in r.stderr
+    assert r.returncode == 2 and "no pre-trained checkpoint" in r.stderr
+    assert "python pretrain.py --preset small" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--method", "l2n"], capture_output=True,
                        text=True, cwd=ROOT)
@@ -148,3 +165,82 @@ def test_missing_data_stops_before_writing_anything(base, tmp_path):
     with pytest.raises(continual.collect.UserError, match="no dataset for 1 of 2 tasks"):
         continual.run("l2m", [SEQ[0], "walker-walk"], tiny_cfg(), str(ckpt), str(data), tmp_path / "run")
     assert not (tmp_path / "run").exists()
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, str(ROOT / "continual.py"), *map(str, args)],
+                          capture_output=True, text=True, cwd=ROOT, **kw)
+
+
+def cli_args(base, out, method, *extra):
+    data, ckpt = base
+    return ["--method", method, "--tasks", ",".join(SEQ), "--preset", "tiny", "--pretrained", ckpt,
+            "--data", data, "--out", out, "--steps", 40, "--batch-size", 8, "--eval-episodes", 1,
+            "--no-bf16", "--pool-size", 6, "--lr", 1e-2, *extra]
+
+
+def results(root, method):
+    res = json.loads((root / "+".join(SEQ) / method / "results.json").read_text())
+    res.pop("wall_s")
+    return res
+
+
+@pytest.mark.parametrize("method", ["l2m", "ewc"])
+def test_seeded_runs_are_identical_and_kill_resumes_exactly(base, tmp_path, method):
+    """One seed, one run, bit for bit: two runs write identical results and states; a run killed
+    (SIGKILL) during task 2, with a torn last line in its metrics.jsonl, resumes to the same results."""
+    for name in ("a", "b"):
+        r = cli(*cli_args(base, tmp_path / name, method), timeout=300)
+        assert r.returncode == 0, r.stderr
+    assert results(tmp_path / "a", method) == results(tmp_path / "b", method)
+    sa, sb = (torch.load(tmp_path / n / "+".join(SEQ) / method / f"02-{SEQ[1]}" / "state.pt",
+                         weights_only=True) for n in "ab")
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # kill during task 2: as soon as its first checkpoint (step 10 of 40) exists
+    run = tmp_path / "killed" / "+".join(SEQ) / method
+    p = subprocess.Popen([sys.executable, str(ROOT / "continual.py"),
+                          *map(str, cli_args(base, tmp_path / "killed", method))], cwd=ROOT,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = run / f"02-{SEQ[1]}" / "ckpt.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and p.poll() is None and not ckpt.exists():
+        time.sleep(0.01)
+    assert p.poll() is None, "the run ended before task 2 checkpointed"
+    p.kill()
+    p.wait()
+    assert not (run / f"02-{SEQ[1]}" / "done.json").exists()
+    with open(run / f"02-{SEQ[1]}" / "metrics.jsonl", "a") as f:
+        f.write('{"step": 11, "lo')  # what a kill during a write leaves
+    r = cli(*cli_args(base, tmp_path / "killed", method), timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert results(tmp_path / "killed", method) == results(tmp_path / "a", method)
+
+
+def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
+    """The default folder names the task list; a changed setting is refused naming its flag; the same
+    command again returns the finished run without training."""
+    r = cli(*cli_args(base, tmp_path, "ft"), timeout=300)
+    assert r.returncode == 0, r.stderr
+    done = tmp_path / "+".join(SEQ) / "ft" / "results.json"
+    stamp = done.stat().st_mtime_ns
+    r = cli(*cli_args(base, tmp_path, "ft"), timeout=300)
+    assert r.returncode == 0 and "complete" in r.stderr and done.stat().st_mtime_ns == stamp
+    for extra, flag in ((["--steps", 41], "--steps 40 there, 41 here"), (["--seed", 1], "--seed 0 there"),
+                        (["--lr", 3e-3], "--lr 0.01 there, 0.003 here")):
+        r = cli(*cli_args(base, tmp_path, "ft"), *extra, timeout=300)
+        assert r.returncode == 2 and flag in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+    assert done.stat().st_mtime_ns == stamp
+
+
+def test_atomic_write_keeps_the_old_file_when_a_write_dies(tmp_path):
+    path = tmp_path / "state.pt"
+    collect.atomic_write(path, lambda tmp: torch.save({"a": torch.ones(2)}, tmp))
+
+    def dies(tmp):
+        Path(tmp).write_bytes(b"half a checkp")
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        collect.atomic_write(path, dies)
+    assert torch.equal(torch.load(path, weights_only=True)["a"], torch.ones(2))
+    assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]  # no temporary file left behind

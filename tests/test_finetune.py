@@ -1,5 +1,6 @@
 """finetune.py: what each method freezes and trains, its checkpoint, and its bad-input messages.
 Real (tiny) datasets from collect.py and a real (tiny) pre-training run; no mocks."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -85,26 +86,75 @@ def test_count_params_and_paper_fractions():
 
 
 def test_bad_input_one_line(base, tmp_path):
+    """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
     data, ckpt = base
-    cases = [
-        (["--method", "loraa", "--task", "hammer", "--pretrained", str(ckpt)], "valid methods: ft, ft-head"),
-        (["--method", "lora", "--task", "hammer", "--pretrained", str(tmp_path / "nope.pt")],
-         "no pre-trained checkpoint"),
-        (["--method", "lora", "--task", "cheetah-run", "--pretrained", str(ckpt), "--data", str(data)],
-         "no dataset for 1 of 1 tasks"),
-    ]
-    # a checkpoint whose action space has 4 dims cannot take a 6-dim task
-    small = M.MDDT(M.config_for("tiny", act_dim=4))
+    ok = ["--method", "lora", "--tasks", "hammer", "--pretrained", str(ckpt), "--data", str(data)]
+    full = tmp_path / "full"  # a full fine-tuning run: its ckpt.pt and its finetuned.pt are no bases
+    finetune.run("ft", ["hammer-v3"], finetune.FinetuneConfig(steps=2, batch_size=8, eval_episodes=0,
+                                                              bf16=False), str(ckpt), str(data), full)
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    small = M.MDDT(M.config_for("tiny", act_dim=4))  # an action space of 4 dims cannot take 6
     ck = torch.load(ckpt, weights_only=True)
     ck["model"], ck["config"]["model"] = small.state_dict(), {**ck["config"]["model"], "act_dim": 4}
     torch.save(ck, tmp_path / "mw_only.pt")
     collect.write_dataset(data, "walker-walk", *collect.collect_random("walker-walk", 1, 0))
-    cases.append((["--method", "lora", "--task", "walker-walk", "--pretrained", str(tmp_path / "mw_only.pt"),
-                   "--data", str(data)], "walker-walk lies outside the pre-trained model's spaces"))
+    (tmp_path / "torn.pt").write_bytes(ckpt.read_bytes()[:1000])
+    cases = [
+        (["--method", "loraa", "--tasks", "hammer", "--pretrained", str(ckpt)], "valid methods: ft, ft-head"),
+        ([*ok[:4], "--pretrained", str(tmp_path / "nope.pt")], "no pre-trained checkpoint"),
+        ([*ok, "--pretrained", str(tmp_path / "torn.pt")], "unreadable checkpoint"),
+        ([*ok, "--pretrained", str(full / "ckpt.pt")], "a finetune checkpoint, not a pre-trained MDDT"),
+        ([*ok, "--pretrained", str(full / "finetuned.pt")], "not a checkpoint of pretrain.py"),
+        (["--method", "lora", "--tasks", "cheetah-run", "--pretrained", str(ckpt), "--data", str(data)],
+         "no dataset for 1 of 1 tasks"),
+        (["--method", "lora", "--tasks", "walker-walk", "--pretrained", str(tmp_path / "mw_only.pt"),
+          "--data", str(data)], "walker-walk lies outside the pre-trained model's spaces"),
+        ([*ok, "--steps", "-4"], "--steps must be at least 1, not -4"),
+        ([*ok, "--steps", "0"], "--steps must be at least 1, not 0"),
+        ([*ok, "--batch-size", "0"], "--batch-size must be at least 1, not 0"),
+        ([*ok, "--batch-size", "-3"], "--batch-size must be at least 1"),
+        ([*ok, "--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+        ([*ok, "--eval-every", "-1"], "--eval-every must be at least 0"),
+        ([*ok, "--lora-rank", "0"], "--lora-rank must be at least 1"),
+        ([*ok, "--lr=-1e-3"], "--lr must be at least 0.0"),
+        ([*ok, "--lora-targets", "q,zz"], "unknown LoRA targets"),
+        (["--method", "lora", "--tasks", ",", "--pretrained", str(ckpt)], "task"),
+        ([*ok, "--out", str(a_file)], "is a file, not a folder"),
+        ([*ok, "--out", str(a_file / "sub")], "is a file, not a folder"),
+    ]
     for args, msg in cases:
-        r = cli("finetune.py", *args, "--preset", "tiny", "--out", str(tmp_path / "runs"))
+        out = [] if "--out" in args else ["--out", str(tmp_path / "runs")]
+        r = cli("finetune.py", *args, "--preset", "tiny", *out)
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
+    """A finished run is returned as it is for the same settings and base; any other setting, base
+    or dataset is refused in one line naming what differs (never silently reused)."""
+    data, ckpt = base
+    cfg = finetune.FinetuneConfig(steps=2, batch_size=8, eval_every=0, eval_episodes=1, bf16=False)
+    out = tmp_path / "lora"
+    first = finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), out)
+    stamp = (out / "finetuned.pt").stat().st_mtime_ns
+    assert finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), out) == first
+    assert (out / "finetuned.pt").stat().st_mtime_ns == stamp  # not trained again
+    other = tmp_path / "other.pt"
+    ck = torch.load(ckpt, weights_only=True)
+    ck["model"] = {k: v * 1.01 for k, v in ck["model"].items()}
+    torch.save(ck, other)
+    for method, c, base_ckpt, what in (
+            ("lora", dataclasses.replace(cfg, lora_rank=4), ckpt, "--lora-rank 8 there, 4 here"),
+            ("lora", dataclasses.replace(cfg, steps=3), ckpt, "--steps 2 there, 3 here"),
+            ("lora", cfg, other, "--pretrained: another base checkpoint there"),
+            ("ia3", cfg, ckpt, "method lora there, ia3 here")):
+        with pytest.raises(collect.UserError, match=what):
+            finetune.run(method, ["hammer-v3"], c, str(base_ckpt), str(data), out)
+    assert (out / "finetuned.pt").stat().st_mtime_ns == stamp
+    config = json.loads((out / "config.json").read_text())
+    assert config["stage"] == "finetune" and config["settings"]["lora_rank"] == 8
 
 
 def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
@@ -155,7 +205,8 @@ def test_shipped_weights_are_the_default_base(base, tmp_path, monkeypatch):
         tol = 0 if k in ("state_mean", "state_std") else 1e-2 * float(a[k].abs().max()) + 1e-6
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=tol)
     monkeypatch.setitem(pretrain.SHIPPED, "small", shipped)
-    args = finetune.argparse.Namespace(pretrained=None, preset="small", data=None, out=str(tmp_path / "runs"))
+    args = finetune.argparse.Namespace(pretrained=None, preset="small", data=None,
+                                       out=str(tmp_path / "runs"))
     monkeypatch.chdir(tmp_path)  # no runs/small/pretrain/ckpt.pt here
     assert finetune.stage_paths(args, "finetune")[0] == str(shipped)
     args.preset = "tiny"  # nothing ships for tiny: the one-line message that names the command

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from model import MDDT, SIZES, Config, MinMaxTokenizer, config_for, lora_hook, n_params  # noqa: E402
+from model import (MDDT, SIZES, Config, MinMaxTokenizer, config_for, lora_hook,  # noqa: E402
+                   n_params)
 
 torch.set_num_threads(1)  # shared 2-core machine; tiny models do not need more
 
@@ -34,21 +35,27 @@ def test_tokenizer_round_trip():
     bins = tok.encode(a)
     assert bins.min() == 0 and bins.max() == 63
     assert (tok.decode(bins) - a).abs().max() <= tok.width / 2 + 1e-6
-    assert torch.equal(tok.encode(tok.decode(torch.arange(64))), torch.arange(64))  # centres are stable
+    centres = tok.decode(torch.arange(64))
+    assert torch.equal(tok.encode(centres), torch.arange(64))  # centres are stable
     assert torch.equal(tok.encode(torch.tensor([-5.0, 5.0])), torch.tensor([0, 63]))  # clipped
 
 
+@pytest.mark.parametrize("head", ["ce", "mse"])
 @pytest.mark.parametrize("field,t,idx", [("states", 2, (0, 2, 5)), ("rtg", 3, (0, 3)),
                                          ("actions", 1, (0, 1, 3)), ("rewards", 2, (0, 2))])
-def test_causal(field, t, idx):
+def test_causal(field, t, idx, head):
     """Changing token i never changes hidden states before i, in any layer, and changes token i."""
-    model = tiny()
-    b = batch(model.cfg, act_dims=(6,))
-    pos = 9 * t + {"states": 0, "rtg": 1, "actions": 2 + idx[-1], "rewards": 8}[field]
+    model = tiny(action_head=head)
+    cfg = model.cfg
+    b = batch(cfg, act_dims=(6,))
+    slot = {"states": cfg.slots["state"][0], "rtg": cfg.slots["rtg"][0],
+            "actions": cfg.slots["action"][idx[-1] if head == "ce" else 0],  # 'mse': one token
+            "rewards": cfg.slots["reward"][0]}[field]
+    pos = cfg.tokens_per_step * t + slot
     _, h0 = model(**b, return_hidden=True)
     b[field] = b[field].clone()
     v = b[field][idx]
-    b[field][idx] = (-0.9 if v > 0 else 0.9) if field == "actions" else v + 0.7  # actions: another bin
+    b[field][idx] = (-0.9 if v > 0 else 0.9) if field == "actions" else v + 0.7  # another bin
     _, h1 = model(**b, return_hidden=True)
     for a, c in zip(h0, h1):
         assert torch.equal(a[0, :pos], c[0, :pos])
@@ -78,7 +85,7 @@ def test_kv_cache_matches_full_recompute(head, hook, T):
         assert torch.equal(a1, a2)  # same bins, so bit-identical actions
     else:
         torch.testing.assert_close(a1, a2, atol=1e-5, rtol=1e-5)
-    assert torch.equal(a1[~b["act_mask"]], torch.zeros_like(a1[~b["act_mask"]]))  # padded dims are 0
+    assert (a1[~b["act_mask"]] == 0).all()  # padded dims are 0
     assert (a1.abs() <= 1).all()
 
 
@@ -89,9 +96,9 @@ def test_act_stops_at_largest_act_dim():
     assert logits.shape[1] == 2 and (a[:, 2:] == 0).all()
 
 
-def test_padded_dims_carry_no_loss():
-    model = tiny()
-    model.train(False)
+@pytest.mark.parametrize("head", ["ce", "mse"])
+def test_padded_dims_carry_no_loss(head):
+    model = tiny(action_head=head)
     b = batch(model.cfg)
     pred = model(**b).detach().requires_grad_()
     loss = model.loss(pred, b["actions"], b["act_mask"])
@@ -103,12 +110,12 @@ def test_padded_dims_carry_no_loss():
     actions[pad] = -actions[pad]
     pred2[pad] = torch.randn_like(pred2[pad]) * 10
     assert torch.equal(model.loss(pred2, actions, b["act_mask"]), loss.detach())
-    # and padded action inputs (PAD tokens) do not change the model's output either
+    # and padded action inputs (PAD tokens, 'mse': zeros) do not change the model's output either
     assert torch.equal(model(**{**b, "actions": actions}), pred.detach())
 
 
 def test_mod_hook_is_per_sample_lora():
-    """mod[name] = lora_hook(A, B) adds x A B for each sample: the same as changing that sample's weight."""
+    """mod[name] = lora_hook(A, B) adds x A B for each sample: as changing that sample's weight."""
     model = tiny()
     b = batch(model.cfg, B=2)
     d, r = model.cfg.n_embd, 3
@@ -142,13 +149,53 @@ def test_optimizer_groups():
     model = tiny()
     opt = model.configure_optimizer()
     decay, no_decay = opt.param_groups
-    assert all(p.dim() == 2 for p in decay["params"])
+    assert decay["weight_decay"] == 0.01 and no_decay["weight_decay"] == 0.0
     ids = lambda g: {id(p) for p in g["params"]}
+    linear = {id(m.weight) for m in model.modules() if isinstance(m, torch.nn.Linear)}
+    assert ids(decay) == linear  # the weights of the embedding Linears, the blocks and the head
     assert id(model.time_emb.weight) in ids(no_decay) and id(model.state_emb.weight) in ids(decay)
     assert sum(p.numel() for g in opt.param_groups for p in g["params"]) == n_params(model)
 
 
-@pytest.mark.parametrize("size,paper", [("40M", 40e6), ("58M", 58e6), ("102M", 102e6), ("200M", 200e6)])
+def test_mse_head_has_one_action_token():
+    """The single-domain DT (appendix): state, RTG, one action token, reward; the RTG token
+    predicts the whole continuous action, so acting is one pass, no per-dim decoding."""
+    model = tiny(action_head="mse")
+    cfg, B, T, d = model.cfg, 4, 5, model.cfg.n_embd
+    assert cfg.tokens_per_step == 4 and cfg.slots["action"] == [2] and cfg.slots["reward"] == [3]
+    assert isinstance(model.act_emb, torch.nn.Linear) and model.act_emb.in_features == 6
+    b = batch(cfg, B=B, T=T)
+    pred, hidden = model(**b, return_hidden=True)
+    assert pred.shape == (B, T, 6) and (pred.abs() <= 1).all()
+    assert all(h.shape == (B, 4 * T, d) for h in hidden)
+    assert model.loss(pred, b["actions"], b["act_mask"]).shape == ()
+    a, out = model.act(**b, return_logits=True)
+    assert a.shape == (B, 6) and out.shape == (B, 6)
+    torch.testing.assert_close(out, pred[:, -1], atol=1e-5, rtol=1e-5)  # what training predicts
+    assert torch.equal(a, out.masked_fill(~b["act_mask"], 0.0))
+    assert model.history_mask(B, T, "cpu").shape == (B, 4 * T, 4 * T)
+    hidden_slots = model.history_mask(B, T, "cpu").any(1).nonzero()[:, 1] % 4
+    assert set(hidden_slots.tolist()) <= {2, 3}  # only actions and rewards are ever hidden
+    drop = tiny(action_head="mse", history_drop=0.5).train()
+    assert drop(**b).shape == (B, T, 6)
+
+
+def test_mse_head_learns():
+    torch.manual_seed(0)
+    model = MDDT(config_for("tiny", action_head="mse", dropout=0.0))
+    b = batch(model.cfg, B=8)
+    opt = model.configure_optimizer(weight_decay=0.0, lr=3e-3)
+    first = model.loss(model(**b), b["actions"], b["act_mask"]).item()
+    for _ in range(30):
+        loss = model.loss(model(**b), b["actions"], b["act_mask"])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < first / 3, (first, loss.item())
+
+
+@pytest.mark.parametrize("size,paper", [("40M", 40e6), ("58M", 58e6), ("102M", 102e6),
+                                        ("200M", 200e6)])
 def test_paper_sizes(size, paper):
     assert abs(n_params(config_for(size)) / paper - 1) < 0.15
 

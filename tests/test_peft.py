@@ -1,5 +1,6 @@
-"""Fine-tuning methods and pools of model.py: identity at init, parameter counts, KV cache, batching,
-routing (count penalty, oracle, identity keys), and that only the method's parameters train."""
+"""Fine-tuning methods and pools of model.py: identity at init, parameter counts, initialisation,
+KV cache, batching, routing (count penalty, oracle, identity keys), the query, and that only the
+method's parameters train, without weight decay."""
 import copy
 import os
 import sys
@@ -8,8 +9,8 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from model import (IA3, MDDT, METHODS, Adapters, LoRA, ModulationPool, PromptPool, PrefixTuning,  # noqa: E402
-                   PromptTuning, PTuningV2, config_for, n_params, trainable_params)
+from model import (IA3, MDDT, METHODS, Adapters, LoRA, ModulationPool, PromptPool,  # noqa: E402
+                   PrefixTuning, PromptTuning, PTuningV2, config_for, n_params, trainable_params)
 from test_model import batch, tiny  # noqa: E402
 
 torch.set_num_threads(1)
@@ -52,8 +53,8 @@ def call(method, model, b):
     return method(model, b, task=TASK[:len(b["states"])])
 
 
-@pytest.mark.parametrize("name", ["lora", "lora-all", "ia3", "adapters", "l2m", "l2m-ia3", "l2m-identity",
-                                  "l2m-oracle"])
+@pytest.mark.parametrize("name", ["lora", "lora-all", "ia3", "adapters", "l2m", "l2m-ia3",
+                                  "l2m-identity", "l2m-oracle"])
 def test_identity_at_init(name):
     model, method = make(name)
     b = batch(model.cfg)
@@ -63,7 +64,8 @@ def test_identity_at_init(name):
 
 def lora_count(cfg, rank, targets):
     d = cfg.n_embd
-    io = {"q": (d, d), "k": (d, d), "v": (d, d), "proj": (d, d), "fc": (d, 4 * d), "mlp_proj": (4 * d, d)}
+    io = {"q": (d, d), "k": (d, d), "v": (d, d), "proj": (d, d), "fc": (d, 4 * d),
+          "mlp_proj": (4 * d, d)}
     return cfg.n_layer * sum(rank * sum(io[t]) for t in targets)
 
 
@@ -75,7 +77,7 @@ def formula(name, cfg):
     return {
         "lora": lora_count(cfg, 8, ("q", "v", "fc")),
         "lora-all": lora_count(cfg, 2, ("q", "k", "v", "proj", "fc", "mlp_proj")),
-        "ia3": L * (d + d + 4 * d),
+        "ia3": L * (d + d + 4 * d) + 4 * d,  # and one vector per token type on the embeddings
         "adapters": L * 2 * (d * m + m + m * d + d),
         "prompt-tuning": 25 * d, "prefix-tuning": 2 * 25 * d, "p-tuning-v2": 2 * 25 * d * L,
         **{f"l2p-{k}": 10 * d + 10 * v for k, v in prompt.items()},
@@ -102,8 +104,9 @@ def test_40M_fractions():
     cfg = config_for("40M")
     with torch.device("meta"):
         model = MDDT(cfg).requires_grad_(False)
-        methods = {"lora": LoRA(cfg), "ia3": IA3(cfg), "adapters": Adapters(cfg), "prompt-tuning": PromptTuning(cfg),
-                   "prefix-tuning": PrefixTuning(cfg), "p-tuning-v2": PTuningV2(cfg),
+        methods = {"lora": LoRA(cfg), "ia3": IA3(cfg), "adapters": Adapters(cfg),
+                   "prompt-tuning": PromptTuning(cfg), "prefix-tuning": PrefixTuning(cfg),
+                   "p-tuning-v2": PTuningV2(cfg),
                    "l2p-pt": METHODS["l2p-pt"](cfg), "l2m": ModulationPool(cfg)}
     frac = {}
     for name, method in methods.items():
@@ -126,7 +129,7 @@ def test_kv_cache_matches_full_recompute(name):
     a2, l2 = model.act_reference(**b, **kw, return_logits=True)
     torch.testing.assert_close(l1, l2, atol=1e-5, rtol=1e-5)
     assert torch.equal(a1, a2)
-    assert not torch.allclose(l1, model.act(**b, return_logits=True)[1])  # the method does something
+    assert not torch.allclose(l1, model.act(**b, return_logits=True)[1])  # the method acts
 
 
 @pytest.mark.parametrize("kind", ["lora", "ia3"])
@@ -157,7 +160,8 @@ def test_count_penalty_changes_the_chosen_key():
     q = 3 * e[:1]
     assert pool.train().select(q).item() == 0  # no earlier task: similarity alone
     pool.update_counts(torch.tensor([[0]] * 10))
-    assert pool.counts.tolist() == [10, 0, 0] and pool.select(q).item() == 0  # counts apply from the next task
+    assert pool.counts.tolist() == [10, 0, 0]
+    assert pool.select(q).item() == 0  # counts apply from the next task on
     pool.freeze_counts()
     assert pool.select(q).item() == 1  # (1 + 0.9) / 2 / 11 < (1 + 0.5) / 2 / 1
     assert pool.eval().select(q).item() == 0  # acting ignores the counts
@@ -167,14 +171,15 @@ def test_oracle_routes_by_task_index():
     model = tiny()
     pool = METHODS["l2m-oracle"](model.cfg, n_tasks=3).eval()
     perturb(pool)
-    b = {k: v[:1].expand(4, *v.shape[1:]) for k, v in batch(model.cfg).items()}  # 4 identical samples
+    b = {k: v[:1].expand(4, *v.shape[1:]) for k, v in batch(model.cfg).items()}  # 4 equal samples
     task = torch.tensor([2, 0, 1, 2])
     kw, aux = pool(model, b, task=task)
     assert aux["idx"][:, 0].tolist() == task.tolist()
     out = model(**b, **kw)
-    assert torch.equal(out[0], out[3]) and not torch.allclose(out[0], out[1]) and not torch.allclose(out[1], out[2])
-    torch.testing.assert_close(out[1:2], model(**{k: v[:1] for k, v in b.items()}, mod=pool.modulators.mod(
-        torch.tensor([0]))), atol=1e-6, rtol=1e-6)
+    assert torch.equal(out[0], out[3])
+    assert not torch.allclose(out[0], out[1]) and not torch.allclose(out[1], out[2])
+    alone = model(**{k: v[:1] for k, v in b.items()}, mod=pool.modulators.mod(torch.tensor([0])))
+    torch.testing.assert_close(out[1:2], alone, atol=1e-6, rtol=1e-6)
     with pytest.raises(ValueError, match="task"):
         pool(model, b)
 
@@ -191,7 +196,8 @@ def test_identity_keys_leave_the_model_unmodulated():
     assert aux["idx"][:, 0].tolist() == [4, 1, 5, 2]
     out, base = model(**b, **kw), model(**b)
     assert torch.equal(out[[0, 2]], base[[0, 2]]) and not torch.allclose(out[[1, 3]], base[[1, 3]])
-    assert not pool.identity[pool.train()(model, b)[1]["idx"]].any()  # training on new tasks: task keys only
+    # training on new tasks: task keys only
+    assert not pool.identity[pool.train()(model, b)[1]["idx"]].any()
     kw, aux = pool(model, b, among="identity")  # training the identity keys on pre-training data
     assert pool.identity[aux["idx"]].all() and torch.equal(model(**b, **kw), base)
     aux["loss"].backward()
@@ -199,7 +205,7 @@ def test_identity_keys_leave_the_model_unmodulated():
 
 
 def test_key_loss_trains_only_keys():
-    """eq. 4: -lambda cos(stopgrad(q), k_j): the query (from the frozen embedding) gets no gradient."""
+    """eq. 4: -lambda cos(stopgrad(q), k_j): the query (the frozen embedding) gets no gradient."""
     model = tiny()
     model.requires_grad_(True)
     for layer in (0, 1):
@@ -210,15 +216,17 @@ def test_key_loss_trains_only_keys():
         assert all(p.grad is None for p in model.parameters())
         assert all(p.grad is None for p in pool.modulators.parameters())
         g = pool.keys.grad.abs().sum(1)
-        assert set(g.nonzero()[:, 0].tolist()) == set(aux["idx"].flatten().tolist())  # the selected keys
+        # only the selected keys
+        assert set(g.nonzero()[:, 0].tolist()) == set(aux["idx"].flatten().tolist())
 
 
 def test_query_options():
     model = tiny()
     b = batch(model.cfg)
-    states = model.embed_ln(model.state_emb(b["states"]))  # embedded states after the embedding LayerNorm
+    # the authors' query: the embedded states, timestep embedding included, after the embedding LN
+    states = model.embed_ln(model.state_emb(b["states"]) + model.time_emb(b["timesteps"]))
     q = ModulationPool(model.cfg, size=2).query(model, b)
-    torch.testing.assert_close(q, states.mean(1), atol=1e-6, rtol=1e-6)  # the paper's: mean embedded state
+    torch.testing.assert_close(q, states.mean(1), atol=1e-6, rtol=1e-6)  # eq. 2: their mean
     q = ModulationPool(model.cfg, size=2, history=1).query(model, b)
     torch.testing.assert_close(q, states[:, -1], atol=1e-6, rtol=1e-6)
     _, hidden = model(**b, return_hidden=True)
@@ -229,9 +237,38 @@ def test_query_options():
     b2 = {**b, "actions": b["actions"].clone(), "rewards": b["rewards"].clone()}
     b2["actions"][:, -1], b2["rewards"][:, -1] = 0.5, 3.0
     assert torch.equal(pool.query(model, b), pool.query(model, b2))
-    assert pool.query(model, b).isfinite().all() and pool.query(model, {k: v[:, :1] for k, v in b.items()}).eq(0).all()
+    assert pool.query(model, b).isfinite().all()
+    assert pool.query(model, {k: v[:, :1] for k, v in b.items()}).eq(0).all()
     with pytest.raises(ValueError, match="state"):
         ModulationPool(model.cfg, token="image")
+
+
+def test_query_time_option():
+    """query_time=False: the embedded states without the timestep embedding; the default keeps
+    it."""
+    model = tiny()
+    b = batch(model.cfg)
+    with_t = ModulationPool(model.cfg, size=2).query(model, b)
+    without = ModulationPool(model.cfg, size=2, query_time=False).query(model, b)
+    states = model.embed_ln(model.state_emb(b["states"]))
+    torch.testing.assert_close(without, states.mean(1), atol=1e-6, rtol=1e-6)
+    assert not torch.allclose(with_t, without, atol=1e-3)
+    late = {**b, "timesteps": b["timesteps"] + 3}  # the same states later in the episode
+    assert not torch.allclose(with_t, ModulationPool(model.cfg, size=2).query(model, late))
+    pool = METHODS["l2p-pt"](model.cfg, size=4, query_time=False)
+    assert torch.equal(pool.query(model, late), pool.query(model, b))
+
+
+def test_query_of_the_single_domain_dt():
+    """4 tokens a timestep ('mse'): the query still pools exactly the state tokens."""
+    model = tiny(action_head="mse")
+    b = batch(model.cfg)
+    states = model.embed_ln(model.state_emb(b["states"]) + model.time_emb(b["timesteps"]))
+    q = ModulationPool(model.cfg, size=2).query(model, b)
+    torch.testing.assert_close(q, states.mean(1), atol=1e-6, rtol=1e-6)
+    _, hidden = model(**b, return_hidden=True)
+    q = ModulationPool(model.cfg, size=2, layer=1, token="reward", history=2).query(model, b)
+    torch.testing.assert_close(q, hidden[1][:, 3::4][:, -2], atol=1e-6, rtol=1e-6)  # not the last
 
 
 def test_l2p_concatenates_top_k_prompts():
@@ -251,7 +288,8 @@ def test_l2p_concatenates_top_k_prompts():
 
 
 def test_prompt_dropout_only_on_prefixes():
-    """Prompt tokens get the model's embedding dropout (0.2); prefixes their own, so neither is dropped twice."""
+    """Prompt tokens get the model's embedding dropout (0.2); prefixes their own, so neither is
+    dropped twice."""
     model = tiny()
     b = batch(model.cfg)
     pt, pre = PromptTuning(model.cfg).train(), PrefixTuning(model.cfg).train()
@@ -295,7 +333,8 @@ def test_unknown_names_list_the_valid_ones():
 
 
 def test_lora_hook_shapes():
-    """LoRA's matrices are 2-D (in, r) for all samples or 3-D (Bsz, in, r) per sample: the same result."""
+    """LoRA's matrices are 2-D (in, r) for all samples or 3-D (Bsz, in, r) per sample: the same
+    result."""
     model = tiny()
     lora = LoRA(model.cfg, rank=4)
     perturb(lora)
@@ -309,3 +348,89 @@ def test_lora_hook_shapes():
                 layer = block.get_submodule(path)
                 layer.weight += (lora.A[t][0, i] @ lora.B[t][0, i] * lora.scale).T
     torch.testing.assert_close(shared, model(**b), atol=1e-5, rtol=1e-5)
+
+
+def kaiming_bound(shape):
+    """The authors' init, kaiming_uniform_(a=sqrt(5)) over a tensor of `shape`: its bound."""
+    fan_in, _ = torch.nn.init._calculate_fan_in_and_fan_out(torch.empty(shape, device="meta"))
+    return torch.nn.init.calculate_gain("leaky_relu", 5 ** 0.5) * (3 / fan_in) ** 0.5
+
+
+def test_lora_init_matches_authors():
+    """A at 40M: the authors' bound, which depends on how their A is flattened: single-task an
+    Embedding (n_layer, 6 slots * r * d) (lora.py), the L2M pool one (30, n_layer, 6, d, r) tensor
+    (l2m.py); 6 slots: q, v and the 4d-wide MLP. B zero, so nothing changes at the start."""
+    cfg = config_for("40M")
+    d, L, r = cfg.n_embd, cfg.n_layer, 8
+    single, pool = LoRA(cfg), ModulationPool(cfg).modulators
+    for lora, shape in ((single, (L, 6 * r * d)), (pool, (30, L, 6, d, r))):
+        bound = kaiming_bound(shape)
+        for A in lora.A.values():
+            assert A.abs().max() <= bound and A.abs().max() > 0.99 * bound
+            assert abs(A.std() / (bound / 3 ** 0.5) - 1) < 0.02  # uniform: std = bound / sqrt(3)
+        assert all((B == 0).all() for B in lora.B.values())
+    assert abs(kaiming_bound((L, 6 * r * d)) - 0.0052) < 1e-4
+    assert abs(kaiming_bound((30, L, 6, d, r)) - 0.0021) < 1e-4
+    old = LoRA(cfg, init="normal")  # the paper's 'normal around zero', std 1 / sqrt(in)
+    assert abs(old.A["q"].std() * d ** 0.5 - 1) < 0.02
+    assert old.A["q"].std() > 11 * single.A["q"].std()  # 12x: std 1 / sqrt(d) vs b / sqrt(3)
+    with pytest.raises(ValueError, match="normal"):
+        LoRA(cfg, init="kaiming")
+
+
+@pytest.mark.parametrize("name", ["lora", "ia3", "adapters", "prompt-tuning", "l2m", "l2m-ia3",
+                                  "l2p-pt"])
+def test_weight_decay_spares_the_method(name):
+    """Attached as net.peft (as finetune.py and continual.py do), no parameter of the method is in
+    a group with weight decay; the MDDT's Linear weights are, frozen or not."""
+    net, method = make(name)
+    net.peft = method
+    for frozen in (False, True):
+        net.requires_grad_(True)
+        if frozen:
+            net.requires_grad_(False)
+            method.requires_grad_(True)
+        groups = net.configure_optimizer(weight_decay=0.1).param_groups
+        decayed = {id(p) for g in groups if g["weight_decay"] > 0 for p in g["params"]}
+        assert not decayed & {id(p) for p in method.parameters()}
+        assert (id(net.blocks[0].attn.q.weight) in decayed) != frozen
+        trained = [p for g in groups for p in g["params"]]
+        assert len(trained) == len({id(p) for p in trained})  # each parameter once
+        assert sum(p.numel() for p in trained) == trainable_params(net)[0]
+
+
+def test_ia3_scales_token_type_embeddings():
+    """(IA)3's 4 embedding vectors scale each token type's embedding (timestep embedding included)
+    before the embedding LayerNorm, all 6 action tokens by one vector; shared or per sample, in
+    training and in the KV-cached act."""
+    model = tiny()
+    ia3 = IA3(model.cfg, n=2)
+    perturb(ia3)
+    b = batch(model.cfg)
+    kw, _ = ia3(model, b)
+    emb = model(**b, **kw, return_hidden=True)[1][0]  # (B, 9T, d): the embedding layer's output
+    s, t = ia3.emb[0], model.time_emb(b["timesteps"])
+    state = model.embed_ln((model.state_emb(b["states"]) + t) * s[0])
+    reward = model.embed_ln((model.rew_emb(b["rewards"][..., None]) + t) * s[3])
+    a = model.embed_actions(b["actions"], b["act_mask"][:, None].expand(-1, 5, -1))
+    action = model.embed_ln((a + t[:, :, None]) * s[2])
+    torch.testing.assert_close(emb[:, 0::9], state, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(emb[:, 8::9], reward, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(emb.view(4, 5, 9, -1)[:, :, 2:8], action, atol=1e-5, rtol=1e-5)
+    # per sample (set 1 for samples 1 and 3): each sample as if alone with its set
+    idx = torch.tensor([0, 1, 0, 1])
+    out = model(**b, mod=ia3.mod(idx))
+    for i in range(4):
+        one = {k: v[i:i + 1] for k, v in b.items()}
+        alone = model(**one, mod=ia3.mod(idx[i:i + 1]))
+        torch.testing.assert_close(out[i:i + 1], alone, atol=1e-5, rtol=1e-5)
+    a1, l1 = model.act(**b, mod=ia3.mod(idx), return_logits=True)
+    a2, l2 = model.act_reference(**b, mod=ia3.mod(idx), return_logits=True)
+    torch.testing.assert_close(l1, l2, atol=1e-5, rtol=1e-5)
+    # the L2M-(IA)3 pool, as the authors', leaves the embeddings alone
+    assert ModulationPool(model.cfg, size=2, kind="ia3").modulators.emb is None
+    plain = IA3(model.cfg, embeds=False)
+    perturb(plain)
+    kw, _ = plain(model, b)
+    embedded = lambda **kw: model(**b, **kw, return_hidden=True)[1][0]
+    assert torch.equal(embedded(**kw), embedded())

@@ -62,11 +62,15 @@ def assert_one_line_error(r, *fragments):
 
 
 def test_config_layers_and_even_batches(data):
-    cfg, _ = pretrain.parse_config([])
-    paper = (cfg.model_size, cfg.batch_size, cfg.steps, cfg.lr, cfg.warmup_steps, cfg.grad_clip, cfg.dropout)
+    run, loop, _ = pretrain.parse_config(["--preset", "paper"])
+    paper = (run.model_size, loop.batch_size, loop.steps, loop.lr, loop.warmup_steps, loop.grad_clip,
+             run.dropout)
     assert paper == ("40M", 1024, 1_000_000, 1e-4, 4000, 0.25, 0.2)
-    cfg, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16", "--tasks", "reach"])
-    assert (cfg.model_size, cfg.steps, cfg.batch_size, cfg.bf16, cfg.suite) == ("tiny", 7, 64, False, None)
+    assert (run.data, run.out) == ("data/paper", "runs/paper/pretrain")
+    run, loop, _ = pretrain.parse_config([])  # the default preset of every stage: small
+    assert (run.model_size, run.data, run.out) == ("small", "data/small", "runs/small/pretrain")
+    run, loop, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16", "--tasks", "reach"])
+    assert (run.model_size, loop.steps, loop.batch_size, loop.bf16, run.suite) == ("tiny", 7, 64, False, None)
     # warm-up is linear from ~0, the cosine ends at min_lr
     cfg = pretrain.TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-6)
     assert pretrain.lr_at(0, cfg) == pytest.approx(1e-4) and pretrain.lr_at(9, cfg) == pytest.approx(1e-3)
@@ -153,7 +157,8 @@ def test_tiny_preset_end_to_end(data, tmp_path):
         json.loads((data / "dmcontrol/point_mass-easy/meta.json").read_text())["return_max"])
     assert [x for x in records if "eval" in x][0]["step"] == 40
     ckpt = torch.load(tmp_path / "ckpt.pt", weights_only=True)
-    assert ckpt["step"] == 40 and ckpt["config"]["train"]["model_size"] == "tiny"
+    assert ckpt["step"] == 40 and ckpt["config"]["run"]["model_size"] == "tiny"
+    assert json.loads((tmp_path / "config.json").read_text())["stage"] == "pretrain"
     assert {"data", "torch", "python"} <= ckpt["rng"].keys() and "optimizer" in ckpt
     model = pretrain.load_pretrained(tmp_path / "ckpt.pt")  # what the fine-tuning stage starts from
     assert model.cfg.n_embd == 64
@@ -218,7 +223,7 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
     before = sha(out / "ckpt.pt")
 
     r = cli(*FAST, "--steps", "3", "--data", data, "--out", out, "--resume", "--model-size", "small")
-    assert_one_line_error(r, "from another config", "n_embd")
+    assert_one_line_error(r, "from another run", "n-embd")
     r = cli(*FAST, "--steps", "3", "--data", data, "--out", out)   # no --resume: never overwrite a run
     assert_one_line_error(r, "--resume")
     assert sha(out / "ckpt.pt") == before

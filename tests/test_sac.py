@@ -1,7 +1,9 @@
-"""collect.py's SAC: the fused update computes what a plain stable-baselines3-style SAC computes; the
-collection loop keeps the whole buffer and resumes exactly."""
+"""collect.py's SAC: the fused update computes what a plain stable-baselines3-style SAC computes;
+the collection loop keeps the whole buffer and resumes exactly."""
 import copy
+import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ import torch.nn.functional as F
 import collect as S
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # A straightforward reference: two separate critic MLPs, three Adams, SB3's train() step by step.
 
 def plain_mlp(inp, out, cfg):
@@ -139,7 +141,8 @@ def test_ensemble_critic_matches_two_mlps(ln_act):
 
 def test_network_shapes_follow_the_paper():
     agent = S.SAC(39, 4, S.SACConfig(compile=False))
-    shapes = lambda p: [tuple(v.shape[1:]) for k, v in p.items() if k.endswith("_w") and k != "ln_w"]
+    def shapes(p):
+        return [tuple(v.shape[1:]) for k, v in p.items() if k.endswith("_w") and k != "ln_w"]
     assert shapes(agent.actor) == [(39, 256), (256, 256), (256, 256), (256, 8)]   # 4 linear layers
     assert shapes(agent.critic) == [(43, 256), (256, 256), (256, 256), (256, 1)]
     assert agent.critic["in_w"].shape[0] == 2
@@ -166,7 +169,8 @@ def test_fused_update_matches_plain_sac(compile):
     check = PlainSAC(11, 3, cfg)
     check.copy_from(agent)                 # our weights after 5 steps, in the reference's layout
     torch.testing.assert_close(agent.log_alpha, ref.log_alpha.detach(), **tol)
-    for mine, theirs in ((check.actor, ref.actor), (check.q, ref.q), (check.q_target, ref.q_target)):
+    pairs = ((check.actor, ref.actor), (check.q, ref.q), (check.q_target, ref.q_target))
+    for mine, theirs in pairs:
         for p, r in zip(mine.parameters(), theirs.parameters()):
             torch.testing.assert_close(p.detach(), r.detach(), **tol)
 
@@ -179,7 +183,8 @@ def test_bf16_update_stays_close_to_fp32_and_keeps_fp32_masters():
         agent = S.SAC(11, 3, S.SACConfig(hidden=128, compile=False, bf16=bf16), seed=0)
         torch.manual_seed(0)
         outs.append([agent.update(*b) for b in batches])
-        assert all(v.dtype == torch.float32 for v in [*agent.critic.values(), *agent.actor.values()])
+        masters = [*agent.critic.values(), *agent.actor.values()]
+        assert all(v.dtype == torch.float32 for v in masters)
     for o32, o16 in zip(*outs):
         for k in ("critic_loss", "actor_loss", "q"):
             torch.testing.assert_close(o16[k], o32[k], rtol=0.05, atol=0.02)
@@ -189,7 +194,8 @@ def test_compiled_bf16_matches_eager_bf16():
     """The compiled update keeps the bf16 weight copies in step with the fp32 masters."""
     g = torch.Generator().manual_seed(0)
     batches = [random_batch(g, 64, 11, 3) for _ in range(8)]
-    agents = [S.SAC(11, 3, S.SACConfig(hidden=64, compile=c, bf16=True), seed=0) for c in (False, True)]
+    agents = [S.SAC(11, 3, S.SACConfig(hidden=64, compile=c, bf16=True), seed=0)
+              for c in (False, True)]
     for step, b in enumerate(batches):
         outs = []
         for agent in agents:
@@ -198,15 +204,17 @@ def test_compiled_bf16_matches_eager_bf16():
         for k in ("critic_loss", "actor_loss", "alpha_loss"):
             torch.testing.assert_close(outs[1][k], outs[0][k], rtol=2e-2, atol=2e-3)
     for k in agents[0].critic_lp:
-        torch.testing.assert_close(agents[1].critic_lp[k].float(), agents[1].critic[k].to(agents[1].critic_lp[k].dtype).float())
+        lp = agents[1].critic_lp[k]
+        torch.testing.assert_close(lp.float(), agents[1].critic[k].to(lp.dtype).float())
         torch.testing.assert_close(agents[1].critic[k], agents[0].critic[k], rtol=2e-2, atol=2e-3)
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # The collection loop
 
 class ToyEnv:
-    """1-D point mass: reward -|x|; 40-step episodes; terminates when |x| > 1.5 (to exercise both ends)."""
+    """1-D point mass: reward -|x|; 40-step episodes; terminates when |x| > 1.5 (to exercise both
+    ends)."""
     act_dim = 1
 
     def __init__(self, seed=0):
@@ -223,7 +231,8 @@ class ToyEnv:
         self.x += 0.3 * float(a[0])
         self.t += 1
         terminated = abs(self.x) > 1.5
-        return self._obs(), -abs(self.x), terminated, self.t >= 40 and not terminated, {"success": abs(self.x) < 0.1}
+        truncated = self.t >= 40 and not terminated
+        return self._obs(), -abs(self.x), terminated, truncated, {"success": abs(self.x) < 0.1}
 
     def get_rng_state(self):
         return copy.deepcopy(self.rng.bit_generator.state)
@@ -232,12 +241,13 @@ class ToyEnv:
         self.rng.bit_generator.state = state
 
 
-SMALL = dict(hidden=32, compile=False, update_every=5, gradient_steps=5, batch_size=32, learning_starts=50)
+SMALL = dict(hidden=32, compile=False, update_every=5, gradient_steps=5, batch_size=32,
+             learning_starts=50)
 
 
 def test_collect_returns_the_whole_buffer_as_episodes():
-    out = S.sac_collect(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1, eval_env=ToyEnv(1), eval_every=250,
-                        eval_episodes=2)
+    out = S.sac_collect(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1,
+                        eval_env=ToyEnv(1), eval_every=250, eval_episodes=2)
     n = len(out["rewards"])
     ends = out["episode_ends"]
     assert n == 500 and out["observations"].shape == (500, 2) and out["actions"].shape == (500, 1)
@@ -246,13 +256,13 @@ def test_collect_returns_the_whole_buffer_as_episodes():
     assert np.all(np.abs(out["actions"]) <= 1)
     # episode returns are the sums of the stored rewards
     starts = np.concatenate([[0], ends[:-1]])
-    np.testing.assert_allclose(out["episode_returns"], [out["rewards"][s:e].sum() for s, e in zip(starts, ends)],
-                               rtol=1e-5)
+    sums = [out["rewards"][s:e].sum() for s, e in zip(starts, ends)]
+    np.testing.assert_allclose(out["episode_returns"], sums, rtol=1e-5)
     # terminals only where an episode terminated; time-limit (40-step) truncations are no terminal
     term = out["terminals"]
     assert set(np.flatnonzero(term) + 1) <= set(ends.tolist())
     lengths = np.diff(np.concatenate([[0], ends]))
-    assert np.all(term[ends[:-1][lengths[:-1] < 40] - 1])      # (the last episode may be cut at 500)
+    assert np.all(term[ends[:-1][lengths[:-1] < 40] - 1])   # (the last one may be cut at 500)
     assert term.sum() < len(ends)
     assert [c["step"] for c in out["curve"]] == [250, 500]
 
@@ -266,7 +276,8 @@ def test_collect_resumes_exactly_from_a_checkpoint(bf16):
                   on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
     assert saved and all(st["step"] == st["episode_ends"][-1] for st in saved)
     state = saved[0]
-    resumed = S.sac_collect(ToyEnv(123), 600, cfg, seed=3, act_dim=1, state=state)   # env RNG comes from the state
+    # the environment's RNG comes from the state, not from ToyEnv(123)
+    resumed = S.sac_collect(ToyEnv(123), 600, cfg, seed=3, act_dim=1, state=state)
     for k in ("observations", "actions", "rewards", "episode_ends"):
         np.testing.assert_array_equal(resumed[k], full[k])
     for k in ("actor", "critic"):
@@ -279,17 +290,44 @@ def test_collect_resumes_exactly_from_a_checkpoint(bf16):
 
 
 def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
-    """collect_sac checkpoints at episode boundaries into OUT/<domain>/.<task>.partial/ (removed by main once
-    the dataset is written); a second call continues from it, environment RNG included, and gets the same
-    data as the uninterrupted run."""
-    first, info = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, ckpt_every=1000, eval_episodes=1,
-                                eval_every=1000, compile=False)
+    """collect_sac checkpoints at episode boundaries into OUT/<domain>/.<task>.partial/ (removed by
+    main once the dataset is written); a second call continues from it, environment RNG included,
+    and gets the same data as the uninterrupted run."""
+    kw = dict(ckpt_every=1000, eval_episodes=1, eval_every=1000, compile=False)
+    first, info = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
     state = tmp_path / "dmcontrol" / ".pendulum-swingup.partial" / "sac_state.pt"
     assert torch.load(state, weights_only=True)["step"] == 1000
-    again, _ = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, ckpt_every=1000, eval_episodes=1,
-                             eval_every=1000, compile=False)
+    assert [p.name for p in state.parent.iterdir()] == ["sac_state.pt"]   # atomic: no temp left
+    again, _ = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
     for k in ("observations", "actions", "rewards", "episode_ends"):
         np.testing.assert_array_equal(again[k], first[k])
-    assert first["observations"].shape == (1100, 3) and list(first["episode_ends"]) == [1000, 1100]
+    assert first["observations"].shape == (1100, 3)
+    assert list(first["episode_ends"]) == [1000, 1100]
     assert info["collector"] == "sac" and info["sac"]["hidden"] == 256 and info["updates"] == 1000
     assert [c["step"] for c in info["eval_curve"]] == [1000]
+
+
+def test_eval_every_zero_means_no_evaluation():
+    out = S.sac_collect(ToyEnv(0), 200, S.SACConfig(**SMALL), seed=0, act_dim=1,
+                        eval_env=ToyEnv(1), eval_every=0)
+    assert out["curve"] == [] and len(out["rewards"]) == 200
+
+
+def test_sac_resume_state_problems_are_one_user_error(tmp_path):
+    """A torn, foreign or mismatched resume state is a UserError naming the folder to delete, not
+    torch's advice to load it with weights_only=False (which could run code)."""
+    cfg = S.SACConfig.dmcontrol(hidden=256)
+    path = tmp_path / ".cheetah-run.partial" / "sac_state.pt"
+    path.parent.mkdir()
+    path.write_bytes(b"not a checkpoint")
+    with pytest.raises(S.UserError, match="unreadable SAC resume state .*delete "
+                       + re.escape(str(path.parent))) as e:
+        S.read_sac_state(path, cfg, 1000)
+    assert "weights_only" not in str(e.value)
+    torch.save({"step": 500, "agent": {"config": dataclasses.asdict(cfg)}}, path)
+    speed_only = dataclasses.replace(cfg, compile=False, bf16=False, threads=2)
+    assert S.read_sac_state(path, speed_only, 1000)["step"] == 500   # speed knobs may change
+    with pytest.raises(S.UserError, match=r"other settings \(hidden=256, now 1024\)"):
+        S.read_sac_state(path, S.SACConfig.dmcontrol(), 1000)
+    with pytest.raises(S.UserError, match="at step 500, past --steps 400"):
+        S.read_sac_state(path, cfg, 400)
