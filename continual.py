@@ -1,18 +1,20 @@
-"""Stage 4 of the L2M pipeline: continual fine-tuning, tasks one after another (paper sections 2.2 and 3.3,
+"""Stage 4 of the L2M pipeline: continual fine-tuning, tasks one after another \
+(paper sections 2.2 and 3.3,
 appendix 'Continual Fine-Tuning').
 
     python continual.py --method l2m --suite dmc6
     python continual.py --method l2m --suite cw10 --preset small --eval-pretrain --identity-keys 100
     python continual.py --method ewc --suite cw10 --ewc-lambda 1e3
 
-Methods: `l2m` (Learning-to-Modulate: a pool of keys with LoRA modulators, selected per sample by the
-similarity of a state query, eqs. 2-4), `l2m-oracle` (one modulator per task, chosen by the task index),
-the L2P prompt pools `l2p-pt`, `l2p-pret`, `l2p-pv2`, and full-model baselines `ft`, `ft-head`,
-`ft-last+head`, `ewc`, `l2`. After each task every task of the sequence is evaluated; `results.json`
-holds the performance matrix (row i: after task i; column j: task j), the final average, and per-task
-forgetting (right after its own training minus at the end, as Wolczyk et al. 2021). `--eval-pretrain`
-also scores the pre-training tasks before and after; with `--identity-keys 100` L2M adds 100 keys that
-mean 'no modulation', trained on the pre-training data first (task-agnostic retention, section 3.3).
+Methods: `l2m` (Learning-to-Modulate: a pool of keys with LoRA modulators, selected per sample by
+the similarity of a state query, eqs. 2-4), `l2m-oracle` (one modulator per task, chosen by the task
+index), the L2P prompt pools `l2p-pt`, `l2p-pret`, `l2p-pv2`, and full-model baselines `ft`,
+`ft-head`, `ft-last+head`, `ewc`, `l2`. After each task every task of the sequence is evaluated;
+`results.json` holds the performance matrix (row i: after task i; column j: task j), the final
+average, and per-task forgetting (right after its own training minus at the end, as
+Wolczyk et al. 2021). `--eval-pretrain` also scores the pre-training tasks before and after; with
+`--identity-keys 100` L2M adds 100 keys that mean 'no modulation', trained on the pre-training
+data first (task-agnostic retention, section 3.3).
 Killed runs resume: finished tasks are kept, the current one continues from its checkpoint.
 """
 from __future__ import annotations
@@ -44,29 +46,32 @@ class ContinualConfig:
     """The paper's settings (appendix 'Continual Fine-Tuning'); PRESETS and flags override them."""
     steps: int = flag(100_000, "updates per task", low=1)
     batch_size: int = flag(256, "sequences per update", low=1)
-    lr: float | None = flag(None, "learning rate (default: L2M 5e-5 on CW10 and 1e-4 on DMC6, L2P 1e-3, "
-                                  "the rest 1e-4, as the appendix; times --lr-scale)", low=0.0)
-    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the small "
-                                "preset's few updates need a larger step)", low=0.0)
-    eval_every: int = flag(50_000, "evaluate every task of the sequence every N updates (0: at the end "
-                                   "of each task only)", low=0)
+    lr: float | None = flag(None, "learning rate (default: L2M 5e-5 on CW10 and 1e-4 on DMC6, "
+                                  "L2P 1e-3, the rest 1e-4, as the appendix; times "
+                                  "--lr-scale)", low=0.0)
+    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
+                                "small preset's few updates need a larger step)", low=0.0)
+    eval_every: int = flag(50_000, "evaluate every task of the sequence every N updates (0: at the "
+                                   "end of each task only)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     pool_size: int | None = flag(None, "keys in the pool (default: 30 for L2M, 100 for L2P)", low=1)
     lora_rank: int = flag(8, "rank of L2M's LoRA modulators", low=1)
-    query_token: str = flag("state", "the tokens the query averages (eq. 2): state, action, reward, "
-                                     "rtg, or several joined with '+'")
-    query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the output "
-                                         "of the first, middle or last block")
+    query_token: str = flag("state", "the tokens the query averages (eq. 2): state, action, "
+                                     "reward, rtg, or several joined with '+'")
+    query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the "
+                                         "output of the first, middle or last block")
     query_history: int = flag(5, "timesteps of the context the query averages over", low=1)
     query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
                                       "authors'; --no-query-timestep: the states alone)")
-    modulator: str = flag("lora", "L2M's modulators: lora, or ia3 (appendix 'Alternative Modulators')")
-    ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 (appendix 'EWC Hyper-Parameter "
-                                  "Search')", low=0.0)
+    modulator: str = flag("lora", "L2M's modulators: lora, or ia3 "
+                                  "(appendix 'Alternative Modulators')")
+    ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 "
+                                  "(appendix 'EWC Hyper-Parameter Search')", low=0.0)
     fisher_batches: int = flag(10, "minibatches whose squared gradients estimate EWC's Fisher (the "
                                    "authors' 10)", low=1)
-    identity_keys: int = flag(0, "L2M: extra keys meaning 'no modulation', trained on the pre-training "
-                                 "data first (section 3.3's task-agnostic retention: 100)", low=0)
+    identity_keys: int = flag(0, "L2M: extra keys meaning 'no modulation', trained on the "
+                                 "pre-training data first "
+                                 "(section 3.3's task-agnostic retention: 100)", low=0)
     identity_steps: int | None = flag(None, "updates training the identity keys (default: --steps)",
                                       low=1)
     bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
@@ -76,20 +81,23 @@ class ContinualConfig:
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
                  identity_steps=20),
-    # ~7 min per method on CW10 on one CPU core (~5 updates/s at batch 32; each of the ten evaluations
-    # of the whole sequence ~15 s): 0.02% of the paper's samples per task, so 10x its learning rates
-    "small": dict(steps=150, batch_size=32, eval_every=0, eval_episodes=3, fisher_batches=10,
-                  identity_steps=150, lr_scale=10.0),
+    # ~20 min per method on CW10 on one CPU core (~12 updates/s at batch 64; each evaluation of the
+    # whole sequence ~25 s): 0.25% of the paper's samples per task, so 20x its learning rates. L2M
+    # on hammer after 1000 updates: 0.2 success at 10x, 0.5 at 30x (single-task FT: 0.8 at 10x,
+    # 0.2 at 30x); 20x lies between, unmeasured
+    "small": dict(steps=1000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
+                  identity_steps=1000, lr_scale=20.0),
     "paper": dict(),
 }
 
 
 class Anchor(nn.Module):
     """EWC (Kirkpatrick et al. 2017) and L2 as a method: its aux loss is the penalty
-    lambda * sum_i F_i (theta_i - theta*_i)^2 over the trainable parameters, theta* the parameters after
-    the previous task. EWC's F is the diagonal Fisher of the previous task (the mean squared gradient
-    on its data); L2 takes F = 1. As the authors' code (the paper is silent): only the last task's
-    Fisher and anchor are kept, and lambda multiplies F without a 1/2. Buffers: checkpoints keep them."""
+    lambda * sum_i F_i (theta_i - theta*_i)^2 over the trainable parameters, theta* the parameters
+    after the previous task. EWC's F is the diagonal Fisher of the previous task (the mean squared
+    gradient on its data); L2 takes F = 1. As the authors' code (the paper is silent): only the last
+    task's Fisher and anchor are kept, and lambda multiplies F without a 1/2. Buffers: checkpoints
+    keep them."""
 
     def __init__(self, net: M.MDDT, lam: float, fisher: bool):
         super().__init__()
@@ -106,10 +114,12 @@ class Anchor(nn.Module):
         if not self.training:
             return {}, {}
         penalty = sum((getattr(self, f"fisher{i}") * (model.get_parameter(k)
-                       - getattr(self, f"anchor{i}")) ** 2).sum() for i, k in enumerate(self.names))
+                       - getattr(self, f"anchor{i}")) ** 2).sum()
+                      for i, k in enumerate(self.names))
         return {}, {"loss": self.active * self.lam * penalty}
 
-    def consolidate(self, net: M.MDDT, dataset, batches: int, batch_size: int, device, seed) -> None:
+    def consolidate(self, net: M.MDDT, dataset, batches: int, batch_size: int, device,
+                    seed) -> None:
         """End of a task: this task's Fisher replaces the last one, the anchor moves to the current
         parameters. `seed` fixes the Fisher's batches (and dropout), so a resumed run is exact."""
         if self.use_fisher:
@@ -135,7 +145,8 @@ class Anchor(nn.Module):
 
 
 def forgetting(matrix: np.ndarray) -> np.ndarray:
-    """Per task j: its performance right after its own training (row j) minus at the end (last row)."""
+    """Per task j: its performance right after its own training (row j) minus at the end
+    (last row)."""
     matrix = np.asarray(matrix, float)
     return np.diag(matrix) - matrix[-1]
 
@@ -150,7 +161,8 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
             return net.anchor
         return None
     net.requires_grad_(False)
-    layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2), "last": net.cfg.n_layer}
+    layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2),
+             "last": net.cfg.n_layer}
     query = dict(token=cfg.query_token, layer=layer[cfg.query_layer], history=cfg.query_history,
                  query_time=cfg.query_timestep)
     try:
@@ -169,9 +181,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
 def among_identity(pool):
     """The pool as a method that selects among its identity keys only: training them on the
     pre-training data teaches them where its states lie (section 3.3)."""
-    method = lambda model, batch, task: pool(model, batch, task, among="identity")
-    method.update_counts = pool.update_counts
-    return method
+    return lambda model, batch, task: pool(model, batch, task, among="identity")
 
 
 def save_state(net, path: Path) -> None:
@@ -179,9 +189,10 @@ def save_state(net, path: Path) -> None:
 
 
 def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
-        eval_pretrain: bool = False, changed: dict | None = None, preset: str | None = None) -> dict:
-    """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's dict.
-    A finished run of the same settings is returned as it is; a killed one resumes."""
+        eval_pretrain: bool = False, changed: dict | None = None,
+        preset: str | None = None) -> dict:
+    """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's
+    dict. A finished run of the same settings is returned as it is; a killed one resumes."""
     t0 = time.time()
     # 1) inputs: the sequence's datasets, the base model, the pre-training data if needed
     datasets = pretrain.load_datasets(tasks, data, preset=preset)
@@ -189,12 +200,13 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     for t in tasks:
         finetune.check_task_fits(net, t)
     identity = cfg.identity_keys if method == "l2m" else 0
-    pre_tasks = collect.read_checkpoint(pretrained)["config"]["tasks"] if eval_pretrain or identity else []
+    pre_tasks = (collect.read_checkpoint(pretrained)["config"]["tasks"]
+                 if eval_pretrain or identity else [])
     pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
     # 2) the run's identity: reuse a finished run of it, continue a killed one, refuse any other
-    record = {"stage": "continual", "method": method, "tasks": tasks, "settings": dataclasses.asdict(cfg),
-              "changed": changed or {}, "pretrained": {"path": str(pretrained),
-                                                       "sha256": collect.sha256(pretrained)},
+    record = {"stage": "continual", "method": method, "tasks": tasks,
+              "settings": dataclasses.asdict(cfg), "changed": changed or {},
+              "pretrained": {"path": str(pretrained), "sha256": collect.sha256(pretrained)},
               "data": finetune.data_fingerprint({**datasets, **(pre_data if identity else {})})}
     if finetune.finished(out, record):
         done = collect.read_json(out / "results.json")
@@ -209,14 +221,16 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     results = {"method": method, "tasks": tasks}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))
-    if eval_pretrain:  # the base model on its own pre-training tasks, before any fine-tuning: the same
-        # for every method, so it is scored once per checkpoint and setting, beside the methods' folders
+    # the base model on its own pre-training tasks, before any fine-tuning: the same for every
+    # method, so it is scored once per checkpoint and setting, beside the methods' folders
+    if eval_pretrain:
         key = dict(pretrained_sha256=record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
                    seed=cfg.seed, bf16=bf16)
         path = out.parent / "pretrain_before.json"
         if not path.exists() or collect.read_json(path).get("key") != key:
             ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes,
-                                   cfg.seed + 20_000, device, bf16, label="pre-training tasks, before")
+                                   cfg.seed + 20_000, device, bf16,
+                                   label="pre-training tasks, before")
             collect.write_json(path, dict(ev, key=key))
         results["pretrain_before"] = collect.read_json(path)["aggregate"]
     lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
@@ -232,7 +246,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                            resume=(sub / "ckpt.pt").exists())
             save_state(net, sub / "state.pt")
         net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-    # 4) the sequence: train on task i, evaluate every task, end the task (counts, Fisher), keep state
+    # 4) the sequence: train on task i, evaluate every task,
+    # end the task (counts, Fisher), keep state
     matrix, t_seq, trained = [], time.time(), 0
     for i, task in enumerate(tasks):
         sub = out / f"{i + 1:02d}-{task}"
@@ -249,8 +264,10 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             collect.write_json(sub / "done.json", {"row": [collect.task_score(ev["tasks"][t])
                                                            for t in tasks], "eval": ev})
             trained += 1
-        elif i == len(tasks) - 1 or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists():
-            net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))  # the last finished
+        elif (i == len(tasks) - 1
+              or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists()):
+            # the last finished
+            net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
         matrix.append(collect.read_json(sub / "done.json")["row"])
         eta = (time.time() - t_seq) / trained * (len(tasks) - i - 1) if trained else None
         print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
@@ -265,8 +282,9 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                    mean_return=last["aggregate"]["mean_return"], trainable_params=trainable,
                    trainable_fraction=trainable / total)
     if eval_pretrain:  # L2M-oracle has no modulator for these tasks: the base model scores them
-        ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes, cfg.seed + 20_000,
-                               device, bf16, method=None if method == "l2m-oracle" else learner,
+        ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes,
+                               cfg.seed + 20_000, device, bf16,
+                               method=None if method == "l2m-oracle" else learner,
                                label="pre-training tasks, after")
         results["pretrain_after"] = ev["aggregate"]
         collect.write_json(out / "pretrain_after.json", ev)
@@ -278,8 +296,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
-    p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined with "
-                   "'+' (default dmc6 when --tasks is not given)")
+    p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined "
+                   "with '+' (default dmc6 when --tasks is not given)")
     p.add_argument("--tasks", help="comma-separated tasks in the order to learn them")
     finetune.add_stage_flags(p, PRESETS, "continual")  # runs go to OUT/<suite>/<method>/
     p.add_argument("--eval-pretrain", action="store_true",
@@ -290,21 +308,23 @@ def main(argv=None):
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
     if any(m not in METHODS for m in methods):
-        raise collect.UserError(f"unknown method {args.method!r}; valid methods: {', '.join(METHODS)}, all")
+        raise collect.UserError(f"unknown method {args.method!r}; valid methods: "
+                                f"{', '.join(METHODS)}, all")
     if not args.suite and not args.tasks:
         args.suite = "dmc6"
     tasks = collect.resolve_tasks(args.suite, args.tasks)
     cfg = pretrain.make_config(ContinualConfig, args, PRESETS[args.preset])
     if cfg.identity_keys and "l2m" not in methods:
-        raise collect.UserError("--identity-keys are L2M's (section 3.3): use them with --method l2m")
+        raise collect.UserError("--identity-keys are L2M's (section 3.3): "
+                                "use them with --method l2m")
     pretrained, data, root = finetune.stage_paths(args, "continual")
     changed = {k: v for k, v in dataclasses.asdict(cfg).items()
                if v != dataclasses.asdict(ContinualConfig(**PRESETS[args.preset]))[k]}
     name = args.suite or "+".join(tasks)
     for m in methods:
         folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")
-        res = run(m, tasks, cfg, pretrained, data, root / name / folder, args.eval_pretrain, changed,
-                  args.preset)
+        res = run(m, tasks, cfg, pretrained, data, root / name / folder, args.eval_pretrain,
+                  changed, args.preset)
         print(f"{m} on {name}: final {res['final']:.3f}, forgetting {res['mean_forgetting']:.3f}"
               + (f", pre-training {res['pretrain_before']} -> {res['pretrain_after']}"
                  if args.eval_pretrain else ""))

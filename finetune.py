@@ -1,18 +1,22 @@
-"""Stage 3 of the L2M pipeline: adapt the pre-trained MDDT to one new task at a time (paper section 3.2,
+"""Stage 3 of the L2M pipeline: adapt the pre-trained MDDT to one new task at a time \
+(paper section 3.2,
 appendices 'Methods' and 'Single-Task Fine-Tuning').
 
     python finetune.py --method lora --task hammer-v3 --pretrained runs/pretrain/small/ckpt.pt
-    python finetune.py --method all --suite cw10 --preset small       # every method on every CW10 task
-    python finetune.py --method ft-mt-pretrained --suite cw10+dmc6     # one model on all tasks at once
-    python finetune.py --method lora --count-params --preset paper     # trainable parameters, no training
+    # every method on every CW10 task
+    python finetune.py --method all --suite cw10 --preset small
+    # one model on all tasks at once
+    python finetune.py --method ft-mt-pretrained --suite cw10+dmc6
+    # trainable parameters, no training
+    python finetune.py --method lora --count-params --preset paper
 
 Methods: full fine-tuning (`ft`), the action head only (`ft-head`), the last block and the head
 (`ft-last+head`), and the parameter-efficient ones of model.py (`adapters`, `lora`, `ia3`,
 `prompt-tuning`, `prefix-tuning`, `p-tuning-v2`) that keep the pre-trained model frozen; plus the
-multi-task baselines `ft-mt-scratch` and `ft-mt-pretrained`. Each run writes into OUT/<method>/<task>/
-`metrics.jsonl`, `eval.json` (with `trainable_params` and `trainable_fraction`) and `finetuned.pt`, which
-holds only what trained plus the pre-trained checkpoint's path and sha256 (`load_finetuned` refuses a
-different base).
+multi-task baselines `ft-mt-scratch` and `ft-mt-pretrained`. Each run writes into
+OUT/<method>/<task>/ `metrics.jsonl`, `eval.json` (with `trainable_params` and `trainable_fraction`)
+and `finetuned.pt`, which holds only what trained plus the pre-trained checkpoint's path and sha256
+(`load_finetuned` refuses a different base).
 """
 from __future__ import annotations
 
@@ -32,8 +36,8 @@ import model as M
 import pretrain
 from pretrain import flag
 
-SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tuning", "prefix-tuning",
-          "p-tuning-v2"]
+SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tuning",
+          "prefix-tuning", "p-tuning-v2"]
 MULTI = ["ft-mt-scratch", "ft-mt-pretrained"]
 PROMPT_METHODS = {"prompt-tuning", "prefix-tuning", "p-tuning-v2"}
 # the multi-task baselines train 1M updates on the 16 tasks of CW10 + DMC6 (appendix 'Single-Task
@@ -43,14 +47,16 @@ MT_STEPS_PER_TASK = 0.625
 
 @dataclass
 class FinetuneConfig:
-    """The paper's settings (appendix 'Single-Task Fine-Tuning'); PRESETS and flags override them."""
-    steps: int = flag(100_000, "updates per task (multi-task baselines: 0.625 of it per task)", low=1)
+    """The paper's settings (appendix 'Single-Task Fine-Tuning');
+    PRESETS and flags override them."""
+    steps: int = flag(100_000, "updates per task (multi-task baselines: 0.625 of it per task)",
+                      low=1)
     batch_size: int = flag(256, "sequences per update (the paper's continual batch size; its "
                                 "single-task one is not stated)", low=1)
     lr: float | None = flag(None, "learning rate (default: 1e-4, the prompt methods 1e-3, as the "
                                   "appendix; times --lr-scale)", low=0.0)
-    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the small "
-                                "preset's few updates need a larger step)", low=0.0)
+    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
+                                "small preset's few updates need a larger step)", low=0.0)
     eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     lora_rank: int = flag(8, "LoRA rank r (eq. 1)", low=1)
@@ -60,31 +66,33 @@ class FinetuneConfig:
     prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
     adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
     bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
-    seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation", low=0)
+    seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
+                     low=0)
 
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
-    # ~2 min per task and method on one CPU core (~5 updates/s at batch 32, the small model): 0.5% of
-    # the paper's updates, so 10x its learning rates (at 1x, 500 updates leave LoRA's greedy actions
-    # unchanged)
-    "small": dict(steps=500, batch_size=32, eval_every=250, eval_episodes=3, lr_scale=10.0),
+    # ~3 min per task and method on one CPU core (~12 updates/s at batch 64, the small model): 0.5%
+    # of the paper's samples, so 10x its learning rates. On hammer (10 episodes): FT 0.8 success after
+    # 500 updates, LoRA (the authors' small init) 0.2 after 1000 and 0.8 after 2000; at 30x FT fell
+    # to 0.2 after 1000
+    "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0),
     "paper": dict(),
 }
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
 
 
 def default_lr(method: str, tasks: list[str] = ()) -> float:
-    """The appendix's learning rates: L2M 5e-5 on CW10 and 1e-4 on DMC6; prompt methods and L2P 1e-3;
-    everything else 1e-4."""
+    """The appendix's learning rates: L2M 5e-5 on CW10 and 1e-4 on DMC6; prompt methods and L2P
+    1e-3; everything else 1e-4."""
     if method in ("l2m", "l2m-oracle"):
         return 5e-5 if tasks and all(collect.domain_of(t) == "metaworld" for t in tasks) else 1e-4
     return 1e-3 if method in PROMPT_METHODS or method.startswith("l2p") else 1e-4
 
 
 def loop_config(cfg, lr: float, steps: int, evaluate: bool = True) -> pretrain.TrainConfig:
-    """The training loop of every fine-tuning run (finetune.py and continual.py): a constant learning
-    rate (the appendix names no schedule), no warm-up, cfg's batch, evaluation and seed."""
+    """The training loop of every fine-tuning run (finetune.py and continual.py): a constant
+    learning rate (the appendix names no schedule), no warm-up, cfg's batch, evaluation and seed."""
     return pretrain.TrainConfig(
         steps=steps, batch_size=cfg.batch_size, lr=lr, min_lr=lr, warmup_steps=0,
         eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes if evaluate else 0,
@@ -95,17 +103,19 @@ def loop_config(cfg, lr: float, steps: int, evaluate: bool = True) -> pretrain.T
 def data_fingerprint(datasets: dict) -> dict:
     """task -> a short hash of its dataset's arrays (their sha256s in meta.json): another dataset of
     the same task makes another run."""
-    return {t: hashlib.sha256(json.dumps(d.meta["sha256"], sort_keys=True).encode()).hexdigest()[:16]
+    return {t: hashlib.sha256(json.dumps(d.meta["sha256"],
+                                         sort_keys=True).encode()).hexdigest()[:16]
             for t, d in datasets.items()}
 
 
-IDENTITY = ("stage", "method", "tasks", "settings", "data")  # what a run computes from (and its base)
+# what a run computes from (and its base)
+IDENTITY = ("stage", "method", "tasks", "settings", "data")
 
 
 def finished(out: Path, record: dict) -> bool:
     """Whether `out` holds the finished run of `record`. A run folder is reused only for the same
-    stage, method, tasks, settings, datasets and base checkpoint (sha256); any other is refused in one
-    line naming what differs, never silently returned or overwritten."""
+    stage, method, tasks, settings, datasets and base checkpoint (sha256); any other is refused in
+    one line naming what differs, never silently returned or overwritten."""
     if not (out / "config.json").exists():
         if (out / "ckpt.pt").exists():
             raise collect.UserError(f"{out} holds a run without config.json (an older version's): "
@@ -118,32 +128,36 @@ def finished(out: Path, record: dict) -> bool:
     diffs += [f"--{k.replace('_', '-')} {settings.get(k)} there, {v} here"
               for k, v in record["settings"].items() if settings.get(k) != v]
     if old.get("pretrained", {}).get("sha256") != record["pretrained"]["sha256"]:
-        diffs.append(f"--pretrained: another base checkpoint there ({old.get('pretrained', {}).get('path')})")
+        diffs.append(f"--pretrained: another base checkpoint there "
+                     f"({old.get('pretrained', {}).get('path')})")
     if old.get("data") != record["data"]:
         diffs.append("--data: other datasets there")
     if diffs:
-        raise collect.UserError(f"{out} holds another run ({'; '.join(diffs)}); pass another --out to "
-                                "keep both, or remove that folder to replace it")
+        raise collect.UserError(f"{out} holds another run ({'; '.join(diffs)}); pass another --out "
+                                "to keep both, or remove that folder to replace it")
     return (out / "results.json").exists()
 
 
 def check_task_fits(model, task: str, what: str = "the pre-trained model") -> None:
-    """A task fits when its state dims, action dims and episode length lie inside the model's spaces."""
+    """A task fits when its state dims, action dims and episode length lie inside the
+    model's spaces."""
     spec, cfg = collect.task_spec(task), model.cfg
     problems = []
     if max(spec.state_index) >= cfg.state_dim:
-        problems.append(f"its state uses dims up to {max(spec.state_index) + 1}, the model has {cfg.state_dim}")
+        problems.append(f"its state uses dims up to {max(spec.state_index) + 1}, "
+                        f"the model has {cfg.state_dim}")
     if spec.act_dim > cfg.act_dim:
         problems.append(f"it has {spec.act_dim} action dims, the model {cfg.act_dim}")
     if spec.max_steps > cfg.max_timestep:
-        problems.append(f"its episodes last {spec.max_steps} steps, the model embeds {cfg.max_timestep}")
+        problems.append(f"its episodes last {spec.max_steps} steps, "
+                        f"the model embeds {cfg.max_timestep}")
     if problems:
         raise collect.UserError(f"{task} lies outside {what}'s spaces: {'; '.join(problems)}")
 
 
 def freeze(method: str, net: M.MDDT) -> None:
-    """The full-model methods: train every parameter (ft and the multi-task baselines), only the action
-    head (ft-head), or the last block and the head (ft-last+head)."""
+    """The full-model methods: train every parameter (ft and the multi-task baselines), only the
+    action head (ft-head), or the last block and the head (ft-last+head)."""
     net.requires_grad_(method in ("ft", *MULTI))
     if method == "ft-head":
         net.head.requires_grad_(True)
@@ -153,9 +167,9 @@ def freeze(method: str, net: M.MDDT) -> None:
 
 
 def prepare(method: str, net: M.MDDT, cfg: FinetuneConfig):
-    """Freeze exactly what `method` leaves frozen; attach its new parameters as `net.peft` (so they train,
-    checkpoint and move with the model). Returns the method (model.py's `kwargs, aux = method(model,
-    batch, task)`) or None for the full-model methods."""
+    """Freeze exactly what `method` leaves frozen; attach its new parameters as `net.peft` (so they
+    train, checkpoint and move with the model). Returns the method (model.py's
+    `kwargs, aux = method(model, batch, task)`) or None for the full-model methods."""
     if method in ("ft", "ft-head", "ft-last+head", *MULTI):
         freeze(method, net)
         return None
@@ -176,16 +190,16 @@ def trainable_state(net) -> dict:
 
 
 def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
-    """A fine-tuned model: the pre-trained checkpoint it names (or `pretrained`) plus what trained. Refuses
-    a base whose sha256 differs from the one it was trained on."""
+    """A fine-tuned model: the pre-trained checkpoint it names (or `pretrained`) plus what trained.
+    Refuses a base whose sha256 differs from the one it was trained on."""
     ft = collect.read_checkpoint(path, device)
     if ft.get("stage") != "finetune":
         raise collect.UserError(f"{path}: not a finetuned.pt of finetune.py")
     base, sha = pretrained or ft["pretrained"]["path"], ft["pretrained"]["sha256"]
     if sha is not None:  # None: ft-mt-scratch has no base
         if not Path(base).exists() or collect.sha256(base) != sha:
-            raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 {sha[:12]}..., "
-                                    f"not {base}; pass that checkpoint")
+            raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 "
+                                    f"{sha[:12]}..., not {base}; pass that checkpoint")
         net = pretrain.load_pretrained(base, device)
     else:
         net = M.MDDT(M.Config(**ft["model"])).to(device)
@@ -225,13 +239,15 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
         check_task_fits(net, t)
     peft = prepare(method, net, cfg)
     # 2) the run's identity: reuse a finished run of it, continue a killed one, refuse any other
-    record = {"stage": "finetune", "method": method, "tasks": tasks, "settings": dataclasses.asdict(cfg),
-              "changed": changed or {}, "pretrained": {"path": str(pretrained), "sha256": base_sha},
+    record = {"stage": "finetune", "method": method, "tasks": tasks,
+              "settings": dataclasses.asdict(cfg), "changed": changed or {},
+              "pretrained": {"path": str(pretrained), "sha256": base_sha},
               "data": data_fingerprint(datasets)}
     if finished(out, record):
         print(f"{method} {','.join(tasks)}: complete in {out}, skipped", file=sys.stderr)
         return collect.read_json(out / "results.json")
-    # 3) train, then what finished: the trained parameters, results.json last (it marks the run done)
+    # 3) train, then what finished: the trained parameters, results.json last
+    # (it marks the run done)
     trainable, total = M.trainable_params(net)
     lr = cfg.lr or default_lr(method) * cfg.lr_scale
     steps = round(cfg.steps * MT_STEPS_PER_TASK * len(tasks)) if method in MULTI else cfg.steps
@@ -243,8 +259,8 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
              "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,
              "pretrained": record["pretrained"]}
     collect.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
-    results = dict(ev or {}, method=method, trainable_params=trainable, trainable_fraction=trainable / total,
-                   wall_s=round(time.time() - t0, 1))
+    results = dict(ev or {}, method=method, trainable_params=trainable,
+                   trainable_fraction=trainable / total, wall_s=round(time.time() - t0, 1))
     collect.write_json(out / "results.json", results)
     return results
 
@@ -254,30 +270,34 @@ def count_params(method: str, cfg: FinetuneConfig, size: str) -> dict:
         net = M.MDDT(M.config_for(size))
         prepare(method, net, cfg)
         trainable, total = M.trainable_params(net)
-    return {"method": method, "model_size": size, "trainable_params": trainable, "total_params": total,
-            "trainable_fraction": trainable / total}
+    return {"method": method, "model_size": size, "trainable_params": trainable,
+            "total_params": total, "trainable_fraction": trainable / total}
 
 
 def add_stage_flags(p, presets: dict, stage: str) -> None:
-    """The flags finetune.py and continual.py share: the checkpoint to start from, preset, data and output."""
-    p.add_argument("--pretrained", help="the pre-trained checkpoint (default: runs/<preset>/pretrain/"
-                   f"ckpt.pt; for small, if absent, the one that ships: {pretrain.SHIPPED['small'].name})")
+    """The flags finetune.py and continual.py share: the checkpoint to start from,
+    preset, data and output."""
+    p.add_argument("--pretrained", help="the pre-trained checkpoint (default: runs/<preset>/"
+                   "pretrain/ckpt.pt; for small, if absent, the one that ships: "
+                   f"{pretrain.SHIPPED['small'].name})")
     pretrain.add_preset_flag(p, presets, "the settings of this stage (and the default paths)")
     p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>)")
     p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
 
 
 def stage_paths(args, stage: str) -> tuple[str, str, Path]:
-    """(pretrained, data, out) with the preset's defaults; one line naming the command if the checkpoint
-    is missing, or if --out cannot be written."""
+    """(pretrained, data, out) with the preset's defaults; one line naming the command if the
+    checkpoint is missing, or if --out cannot be written."""
     pretrained = args.pretrained or f"runs/{args.preset}/pretrain/ckpt.pt"
     shipped = pretrain.SHIPPED.get(args.preset)
     if not args.pretrained and not Path(pretrained).exists() and shipped and shipped.exists():
-        pretrained = str(shipped)  # no pre-training of our own: the checkpoint that ships with the repository
+        # no pre-training of our own: the checkpoint that ships with the repository
+        pretrained = str(shipped)
     if not Path(pretrained).exists():
-        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with `python pretrain.py "
-                                f"--preset {args.preset}` (it names the collect.py commands for "
-                                f"data/{args.preset} if the data is missing), or pass --pretrained")
+        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with "
+                                f"`python pretrain.py --preset {args.preset}` (it names the "
+                                f"collect.py commands for data/{args.preset} if the data is "
+                                "missing), or pass --pretrained")
     out = pretrain.writable_folder(args.out or f"runs/{args.preset}/{stage}")
     return pretrained, args.data or f"data/{args.preset}", out
 
@@ -286,11 +306,12 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all' "
                    "(the nine single-task methods)")
-    p.add_argument("--tasks", "--task", help="comma-separated tasks, e.g. hammer-v3, fine-tuned one by "
-                   "one (the multi-task baselines: all at once)")
+    p.add_argument("--tasks", "--task", help="comma-separated tasks, e.g. hammer-v3, fine-tuned "
+                   "one by one (the multi-task baselines: all at once)")
     p.add_argument("--suite", help="every task of a suite in turn (cw10, dmc6, or joined with '+')")
     add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
-    p.add_argument("--count-params", action="store_true", help="print trainable parameters as JSON and exit")
+    p.add_argument("--count-params", action="store_true",
+                   help="print trainable parameters as JSON and exit")
     pretrain.add_config_flags(p, FinetuneConfig, PRESETS, types={"lr": float})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]

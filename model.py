@@ -678,8 +678,8 @@ class KeyPool(nn.Module):
     authors' query (True); False routes by what the states show alone, not how far into the
     episode they are. Keys >= size are 'identity' keys: they mean no modulation (task-agnostic
     retention, section 3.3).
-    Training loop: add aux['loss'] to the CE, call update_counts(aux['idx']) every step and
-    freeze_counts() at the end of each task; the pool's own train()/eval() switches the count
+    Training loop: add aux['loss'] to the CE and call freeze_counts() at the end of each task; the
+    pool counts its own selections while training, and its train()/eval() switches the count
     penalty.
     """
 
@@ -741,6 +741,8 @@ class KeyPool(nn.Module):
         # pull the selected keys toward the query: L2P's surrogate loss, the key term of eq. 4
         # (lambda 0.5); 1 - cos has the gradient of -cos and reads as a distance
         cos = F.cosine_similarity(q[:, None], self.keys[idx], dim=-1)  # (B, top_k)
+        if self.training:  # n(k_i) of eq. 3 counts the selections made while training
+            self.update_counts(idx)
         return idx, dict(loss=self.lam * (1 - cos).sum(1).mean(), idx=idx)
 
     @torch.no_grad()

@@ -1,17 +1,20 @@
-"""Stage 2 of the L2M pipeline: pre-train the Multi-Domain Decision Transformer, evaluate it online.
+"""Stage 2 of the L2M pipeline: pre-train the Multi-Domain Decision Transformer, \
+evaluate it online.
 
-The MDDT (paper section 2.3) learns from the offline datasets of many tasks at once, with the settings of
-appendix 'Pre-training'; evaluation rolls out every task in its real environment.
+The MDDT (paper section 2.3) learns from the offline datasets of many tasks at once, with the
+settings of appendix 'Pre-training'; evaluation rolls out every task in its real environment.
 
-    python pretrain.py --suite mt40+dmc10 --preset small       # data/small -> runs/small/pretrain
-    python pretrain.py --suite mt40 --out runs/pretrain/mt40             # cross-domain ablation's base model
-    python pretrain.py --suite mt40 --action-head mse --out runs/pretrain/mt40-mse   # single-domain DT
-    torchrun --standalone --nproc_per_node 4 pretrain.py --suite mt40+dmc10 --out runs/pretrain/paper
+    python pretrain.py --suite mt40+dmc10 --preset small      # data/small -> runs/small/pretrain
+    python pretrain.py --suite mt40 --out runs/pretrain/mt40  # cross-domain ablation's base model
+    # single-domain DT
+    python pretrain.py --suite mt40 --action-head mse --out runs/pretrain/mt40-mse
+    torchrun --standalone --nproc_per_node 4 pretrain.py --suite mt40+dmc10 \\
+        --out runs/pretrain/paper
 
-Writes into --out: `metrics.jsonl` (one JSON object per logged step and per evaluation), `eval.json` (the
-latest evaluation: per task and aggregated), `config.json`, and `ckpt.pt` (model, optimizer, step, RNG
-states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues a killed run
-exactly; SIGTERM (what schedulers send before preempting) writes a checkpoint first.
+Writes into --out: `metrics.jsonl` (one JSON object per logged step and per evaluation), `eval.json`
+(the latest evaluation: per task and aggregated), `config.json`, and `ckpt.pt` (model, optimizer,
+step, RNG states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues
+a killed run exactly; SIGTERM (what schedulers send before preempting) writes a checkpoint first.
 Later stages reuse `train`, `evaluate` and `load_pretrained`.
 """
 from __future__ import annotations
@@ -40,73 +43,82 @@ import model as M
 
 
 def flag(default, help, low=None):
-    """A dataclass field whose help text is also its --flag's help; `low`: the smallest valid value."""
+    """A dataclass field whose help text is also its --flag's help;
+    `low`: the smallest valid value."""
     return field(default=default, metadata={"help": help, "low": low})
 
 
 @dataclass
 class PretrainConfig:
-    """What pre-training runs on and what it builds: data, run folder, model. Defaults: the paper's."""
+    """What pre-training runs on and what it builds: data, run folder, model.
+    Defaults: the paper's."""
     suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
     tasks: str | None = flag(None, "comma-separated task names instead of --suite")
     data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>)")
     out: str | None = flag(None, "run folder: metrics.jsonl, eval.json, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
     model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")
-    action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action token "
-                                  "(the single-domain DT of the appendix)")
+    action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action "
+                                  "token (the single-domain DT of the appendix)")
     dropout: float = flag(0.2, "dropout in the trunk and on the embeddings", low=0.0)
-    embed_ln: bool = flag(True, "LayerNorm over the embedded tokens (the authors' HF Decision Transformer)")
-    history_drop: float = flag(0.0, "training: each past timestep hides its action and reward tokens "
-                                    "from later ones with this chance (0: the paper; not in the paper: "
-                                    "stops copying)", low=0.0)
-    state_norm: bool = flag(False, "standardise each state dim by the training data's mean and std (not "
-                                   "in the paper: small models learn to read the state much faster)")
+    embed_ln: bool = flag(True, "LayerNorm over the embedded tokens (the authors' HF Decision "
+                                "Transformer)")
+    history_drop: float = flag(0.0, "training: each past timestep hides its action and reward "
+                                    "tokens from later ones with this chance (0: the paper; not in "
+                                    "the paper: stops copying)", low=0.0)
+    state_norm: bool = flag(False, "standardise each state dim by the training data's mean and std "
+                                   "(not in the paper: small models learn to read the state much "
+                                   "faster)")
     context: int = flag(5, "timesteps per sequence (9 tokens each: 45 tokens)", low=1)
 
 
 @dataclass
 class TrainConfig:
-    """The training loop's settings, shared by every stage (appendix 'Pre-training' for the defaults)."""
+    """The training loop's settings, shared by every stage
+    (appendix 'Pre-training' for the defaults)."""
     steps: int = flag(1_000_000, "optimizer updates", low=1)
-    batch_size: int = flag(1024, "sequences per update, over all processes and accumulation steps", low=1)
-    grad_accum: int = flag(1, "split each process's share of the batch into this many micro-batches", low=1)
+    batch_size: int = flag(1024, "sequences per update, over all processes and accumulation steps",
+                           low=1)
+    grad_accum: int = flag(1, "split each process's share of the batch into this many "
+                              "micro-batches", low=1)
     lr: float = flag(1e-4, "peak learning rate (AdamW)", low=0.0)
     min_lr: float = flag(1e-6, "the cosine decay ends here", low=0.0)
     warmup_steps: int = flag(4000, "linear warm-up from 0 to --lr", low=0)
-    weight_decay: float = flag(0.01, "AdamW's decoupled weight decay (the trunk's matmul weights only)",
-                               low=0.0)
+    weight_decay: float = flag(0.01, "AdamW's decoupled weight decay "
+                                     "(the trunk's matmul weights only)", low=0.0)
     # The paper keeps "default values for remaining parameters": PyTorch's AdamW betas.
     beta1: float = flag(0.9, "AdamW beta1", low=0.0)
     beta2: float = flag(0.999, "AdamW beta2", low=0.0)
     grad_clip: float = flag(0.25, "clip the global gradient norm to this", low=0.0)
-    bf16: bool = flag(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with AMX or "
-                            "AVX512-BF16)")
-    compile: bool = flag(False, "torch.compile the forward and loss (bench.py --only train measures it: on "
-                                "a CPU it does not pay); methods' hooks always run eager")
+    bf16: bool = flag(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with "
+                            "AMX or AVX512-BF16)")
+    compile: bool = flag(False, "torch.compile the forward and loss (bench.py --only train "
+                                "measures it: on a CPU it does not pay); methods' hooks always "
+                                "run eager")
     eval_every: int = flag(50_000, "evaluate online every N updates (0: only at the end)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation (0: no evaluation)", low=0)
     log_every: int = flag(100, "write the mean loss to metrics.jsonl every N updates", low=1)
-    ckpt_every: int = flag(10_000, "write ckpt.pt every N updates (also at every evaluation and the end)",
-                           low=1)
+    ckpt_every: int = flag(10_000, "write ckpt.pt every N updates "
+                                   "(also at every evaluation and the end)", low=1)
     seed: int = flag(0, "seeds the model, the data sampling and the evaluation episodes", low=0)
-    threads: int = flag(0, "CPU threads per process (0: PyTorch's default); exact --resume needs the same",
-                        low=0)
+    threads: int = flag(0, "CPU threads per process (0: PyTorch's default); "
+                           "exact --resume needs the same", low=0)
 
 
 # --preset P: pre-training's values (PretrainConfig and TrainConfig fields) for P
 PRESETS = {
     # seconds on a laptop CPU: for tests and CI; learns little
     # (one thread: ops this small gain nothing from two, and on a busy machine OpenMP threads spin)
-    "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30, eval_every=0,
-                 eval_episodes=1, log_every=10, ckpt_every=100, threads=1, state_norm=True,
-                 history_drop=0.5),
-    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a small
-    # model learn far more per CPU-second (bench.py --only learn; README 'Learning per CPU-second'):
-    # standardised states, history dropout 0.5, no dropout; and a 10x higher lr for 0.57M parameters
+    "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30,
+                 eval_every=0, eval_episodes=1, log_every=10, ckpt_every=100, threads=1,
+                 state_norm=True, history_drop=0.5),
+    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a
+    # small model learn far more per CPU-second (bench.py --only learn; README 'Learning per
+    # CPU-second'): standardised states, history dropout 0.5, no dropout; and a 10x higher lr for
+    # 0.57M parameters
     "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000,
-                  dropout=0.0, state_norm=True, history_drop=0.5, eval_every=12_000, eval_episodes=10,
-                  log_every=100, ckpt_every=1000, threads=1),
+                  dropout=0.0, state_norm=True, history_drop=0.5, eval_every=12_000,
+                  eval_episodes=10, log_every=100, ckpt_every=1000, threads=1),
     # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
     "paper": dict(),
 }
@@ -114,8 +126,8 @@ DEFAULT_PRESET = "small"  # the same default preset in every stage
 
 
 # Fields a resumed run may change without changing what it computes (everything else must match).
-OPERATIONAL = {"eval_every", "eval_episodes", "log_every", "ckpt_every", "grad_accum", "bf16", "threads",
-               "compile"}
+OPERATIONAL = {"eval_every", "eval_episodes", "log_every", "ckpt_every", "grad_accum", "bf16",
+               "threads", "compile"}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from seeds the data collectors did not use
 
 
@@ -123,13 +135,13 @@ class Stopped(collect.UserError):
     """SIGTERM arrived; the checkpoint is written. Printed as one line like bad input."""
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Data: even task sampling, one global batch per update
 
 def batch_counts(datasets: list, batch_size: int, rng: np.random.Generator) -> np.ndarray:
-    """Windows per task for one batch, as the authors' sampler draws them: the batch split evenly over the
-    domains (half Meta-World, half DMControl), each domain's share evenly over its tasks; remainders go
-    to randomly chosen domains, then tasks."""
+    """Windows per task for one batch, as the authors' sampler draws them: the batch split evenly
+    over the domains (half Meta-World, half DMControl), each domain's share evenly over its tasks;
+    remainders go to randomly chosen domains, then tasks."""
     def split(total, n):  # total into n near-equal parts, the extra ones at random places
         parts = np.full(n, total // n)
         parts[rng.choice(n, total % n, replace=False)] += 1
@@ -143,8 +155,8 @@ def batch_counts(datasets: list, batch_size: int, rng: np.random.Generator) -> n
 
 
 def sample_batch(datasets: list, batch_size: int, context: int, rng: np.random.Generator) -> dict:
-    """A global batch of `batch_size` windows, `batch_counts` per task. Each task's windows come from
-    `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
+    """A global batch of `batch_size` windows, `batch_counts` per task. Each task's windows come
+    from `Dataset.sample` (index arithmetic on memory-mapped arrays, no loop per sample)."""
     counts = batch_counts(datasets, batch_size, rng)
     parts = [d.sample(int(c), context, rng) for d, c in zip(datasets, counts) if c > 0]
     batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -153,7 +165,8 @@ def sample_batch(datasets: list, batch_size: int, context: int, rng: np.random.G
 
 
 def to_tensors(batch: dict, device) -> dict:
-    """numpy batch -> the keyword inputs of MDDT.forward (act_mask: True for the task's real action dims)."""
+    """numpy batch -> the keyword inputs of MDDT.forward
+    (act_mask: True for the task's real action dims)."""
     t = {k: torch.from_numpy(batch[k]).to(device)
          for k in ("states", "actions", "rewards", "rtg", "timesteps")}
     act_dim = torch.from_numpy(batch["act_dim"]).to(device)
@@ -165,8 +178,9 @@ SAC_MINUTES = {"small": 9}  # per DMControl task on one CPU core (collect.py --p
 
 
 def load_datasets(tasks: list[str], data: str, suite: str | None = None, preset: str | None = None):
-    """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and the
-    collect.py commands that make them (collect.py skips complete tasks: a command is safe to rerun)."""
+    """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and
+    the collect.py commands that make them (collect.py skips complete tasks: a command is safe to
+    rerun)."""
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
     if missing:
@@ -182,31 +196,34 @@ def load_datasets(tasks: list[str], data: str, suite: str | None = None, preset:
                 groups[f"--tasks {','.join(rest)}"] = rest
         cmds = [f"`python collect.py {sel} {policy[collect.domain_of(ts[0])]} --out {data}`"
                 for sel, ts in groups.items()]
-        names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more"
+                                          if len(missing) > 5 else "")
         n_sac = sum(collect.domain_of(t) == "dmcontrol" for t in missing)
         cost = (f" (SAC: ~{n_sac * SAC_MINUTES[preset]} min on one CPU core)"
                 if n_sac and preset in SAC_MINUTES else "")
-        raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks ({names}); "
-                                f"make them with {' and '.join(cmds)}{cost}")
+        raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks "
+                                f"({names}); make them with {' and '.join(cmds)}{cost}")
     return {t: collect.load_dataset(folder(t)) for t in tasks}
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Online evaluation: every task x episode as one batch of environments, KV-cached decoding
 
 @torch.no_grad()
-def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: int = 0, device="cpu",
-             bf16: bool = False, method=None, label: str = "eval") -> dict:
-    """Roll out `episodes` episodes of every task, all environments stepped together (collect.VecEnv),
-    and return per-task scores and their aggregates.
+def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: int = 0,
+             device="cpu", bf16: bool = False, method=None, label: str = "eval") -> dict:
+    """Roll out `episodes` episodes of every task, all environments stepped together
+    (collect.VecEnv), and return per-task scores and their aggregates.
 
     targets: task -> its Dataset (conditions on `target_return`, the maximum return in the data;
-    appendix 'Pre-training') or a number (a constant target return). The RTG starts at target / reward
-    scale and falls by each scaled reward (section 2.3). The context is the last min(t + 1, context)
-    timesteps: all environments are in lockstep, so they share one length and need no padding. Only
-    environments still running are fed (Meta-World ends after 200 steps, DMControl after 1000).
-    method: a fine-tuning method of model.py, called `kwargs, aux = method(model, inputs, task)` with
-    each environment's task index into `tasks` (L2M-oracle routes by it); its kwargs go to `model.act`.
+    appendix 'Pre-training') or a number (a constant target return). The RTG starts at
+    target / reward scale and falls by each scaled reward (section 2.3). The context is the last
+    min(t + 1, context) timesteps: all environments are in lockstep, so they share one length and
+    need no padding. Only environments still running are fed (Meta-World ends after 200 steps,
+    DMControl after 1000).
+    method: a fine-tuning method of model.py, called `kwargs, aux = method(model, inputs, task)`
+    with each environment's task index into `tasks` (L2M-oracle routes by it); its kwargs go to
+    `model.act`.
     """
     was_training = model.training
     model.eval()
@@ -216,24 +233,30 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     vec = collect.VecEnv(names, seed)
     n, K, A = len(names), model.cfg.context, collect.MAX_ACT_DIM
     scale = np.array([s.reward_scale for s in vec.specs], np.float32)
-    target = lambda t: targets[t].target_return if isinstance(targets[t], collect.Dataset) else float(targets[t])
+    target = lambda t: (targets[t].target_return if isinstance(targets[t], collect.Dataset)
+                        else float(targets[t]))
     rtg_now = np.array([target(t) for t in names], np.float32) / scale
-    act_mask = torch.arange(A, device=device) < torch.as_tensor(vec.act_dims, device=device)[:, None]
+    act_mask = (torch.arange(A, device=device)
+                < torch.as_tensor(vec.act_dims, device=device)[:, None])
     # the last K timesteps of every environment; slot -1 is the current one
-    hist = {"states": np.zeros((n, K, collect.STATE_DIM), np.float32), "actions": np.zeros((n, K, A), np.float32),
+    hist = {"states": np.zeros((n, K, collect.STATE_DIM), np.float32),
+            "actions": np.zeros((n, K, A), np.float32),
             "rewards": np.zeros((n, K), np.float32), "rtg": np.zeros((n, K), np.float32),
             "timesteps": np.zeros((n, K), np.int64)}
     obs, t = vec.reset(), 0
     progress = collect.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
     while not vec.done.all():
         for h in hist.values():
-            h[:, :-1] = h[:, 1:]  # slide the window one step (numpy copies overlapping slices safely)
+            # slide the window one step (numpy copies overlapping slices safely)
+            h[:, :-1] = h[:, 1:]
         hist["states"][:, -1], hist["rtg"][:, -1], hist["timesteps"][:, -1] = obs, rtg_now, t
-        hist["actions"][:, -1], hist["rewards"][:, -1] = 0.0, 0.0  # not known yet; `act` ignores them
+        # not known yet; `act` ignores them
+        hist["actions"][:, -1], hist["rewards"][:, -1] = 0.0, 0.0
         live, T = np.flatnonzero(~vec.done), min(t + 1, K)
         inputs = {k: torch.from_numpy(h[live, -T:]).to(device) for k, h in hist.items()}
         inputs["act_mask"] = act_mask[live]
-        kw = method(model, inputs, task_index[torch.from_numpy(live)])[0] if method is not None else {}
+        kw = (method(model, inputs, task_index[torch.from_numpy(live)])[0]
+              if method is not None else {})
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             a = model.act(**inputs, **kw)
         actions = np.zeros((n, A), np.float32)
@@ -246,26 +269,33 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     model.train(was_training)
 
     per_task = {}
-    returns, success = vec.returns.reshape(len(tasks), episodes), vec.success.reshape(len(tasks), episodes)
+    returns, success = (vec.returns.reshape(len(tasks), episodes),
+                        vec.success.reshape(len(tasks), episodes))
     success_any = vec.success_any.reshape(len(tasks), episodes)
     for i, task in enumerate(tasks):
-        r = {"return": float(returns[i].mean()), "return_std": float(returns[i].std()), "episodes": episodes,
-             "target_return": target(task)}
+        r = {"return": float(returns[i].mean()), "return_std": float(returns[i].std()),
+             "episodes": episodes, "target_return": target(task)}
         if collect.domain_of(task) == "metaworld":
-            r["success_rate"] = float(success[i].mean())   # the flag at the last step (the authors')
+            r["success_rate"] = float(success[i].mean())  # the flag at the last step (the authors')
             r["success_rate_any"] = float(success_any[i].mean())
-        else:  # data-normalized (appendix 'Environments'): the dataset's own mean where we collected it
+        else:
+            # data-normalized (appendix 'Environments'):
+            # the dataset's own mean where we collected it
             meta = targets[task].meta if isinstance(targets[task], collect.Dataset) else None
             with np.errstate(divide="ignore", invalid="ignore"):
                 score = float(collect.normalized_score(task, r["return"], meta))
-            r["normalized_score"] = score if math.isfinite(score) else None  # undefined: data mean = random's
+            # undefined: data mean = random's
+            r["normalized_score"] = score if math.isfinite(score) else None
         per_task[task] = r
     mw = [r["success_rate"] for r in per_task.values() if "success_rate" in r]
-    dmc = [r["normalized_score"] for r in per_task.values() if r.get("normalized_score") is not None]
-    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}  # the paper's 'Mean Reward'
+    dmc = [r["normalized_score"] for r in per_task.values()
+           if r.get("normalized_score") is not None]
+    # the paper's 'Mean Reward'
+    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
     if mw:
         agg["metaworld_success_rate"] = float(np.mean(mw))
-        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in per_task.values()
+        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"]
+                                                           for r in per_task.values()
                                                            if "success_rate_any" in r]))
     if dmc:
         agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
@@ -276,12 +306,13 @@ def summary(ev: dict) -> str:
     return ", ".join(f"{k} {v:.3f}" for k, v in ev["aggregate"].items())
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 # Training loop
 
 def lr_at(step: int, cfg: TrainConfig) -> float:
-    """Linear warm-up to cfg.lr, then cosine decay to cfg.min_lr at cfg.steps (appendix 'Pre-training').
-    A pure function of the step: the step is all the scheduler state a checkpoint needs."""
+    """Linear warm-up to cfg.lr, then cosine decay to cfg.min_lr at cfg.steps (appendix
+    'Pre-training'). A pure function of the step: the step is all the scheduler state a checkpoint
+    needs."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
     progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
@@ -297,8 +328,8 @@ def bf16_available(device: torch.device) -> bool:
 
 
 def distributed() -> tuple[int, int, torch.device]:
-    """(rank, world size, device). Initialises torch.distributed only under torchrun with WORLD_SIZE > 1:
-    nccl on GPUs (one per process, LOCAL_RANK), gloo on CPUs."""
+    """(rank, world size, device). Initialises torch.distributed only under torchrun with
+    WORLD_SIZE > 1: nccl on GPUs (one per process, LOCAL_RANK), gloo on CPUs."""
     world = int(os.environ.get("WORLD_SIZE", 1))
     if torch.cuda.is_available():
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
@@ -306,18 +337,23 @@ def distributed() -> tuple[int, int, torch.device]:
     else:
         device = torch.device("cpu")
     if world > 1 and not dist.is_initialized():
-        # rank 0 evaluates alone while the others wait in their next collective: allow long evaluations
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=timedelta(hours=3))
+        # rank 0 evaluates alone while the others wait in their next collective:
+        # allow long evaluations
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo",
+                                timeout=timedelta(hours=3))
     return (dist.get_rank() if world > 1 else 0), world, device
 
 
 def _rng_state(device) -> tuple:
-    return (torch.get_rng_state(), torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
+    return (torch.get_rng_state(),
+            torch.cuda.get_rng_state(device) if device.type == "cuda" else None)
 
 
-def save_checkpoint(path: Path, model, optimizer, step, data_rng, record, rank, world, device) -> None:
-    """All ranks call this (it gathers every rank's torch RNG, for dropout); rank 0 writes, atomically:
-    a kill mid-write leaves the previous checkpoint. record: the run's config (loop, model, tasks)."""
+def save_checkpoint(path: Path, model, optimizer, step, data_rng, record, rank, world,
+                    device) -> None:
+    """All ranks call this (it gathers every rank's torch RNG, for dropout); rank 0 writes,
+    atomically: a kill mid-write leaves the previous checkpoint. record: the run's config
+    (loop, model, tasks)."""
     torch_rng = [None] * world
     if world > 1:
         dist.all_gather_object(torch_rng, _rng_state(device))
@@ -326,7 +362,8 @@ def save_checkpoint(path: Path, model, optimizer, step, data_rng, record, rank, 
     if rank != 0:
         return
     ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step,
-            "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng, "python": random.getstate()},
+            "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng,
+                    "python": random.getstate()},
             "config": record}
     collect.atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
@@ -341,33 +378,34 @@ def check_compatible(saved: dict, record: dict, path) -> None:
     for part in ("stage", "method", "run", "model", "train"):
         old, new = saved.get(part), record.get(part)
         if isinstance(old, dict) and isinstance(new, dict):
-            diffs += [f"{k.replace('_', '-')} {old[k]} in the checkpoint, {new.get(k)} now" for k in old
-                      if k not in OPERATIONAL | PATHS and old[k] != new.get(k)]
+            diffs += [f"{k.replace('_', '-')} {old[k]} in the checkpoint, {new.get(k)} now"
+                      for k in old if k not in OPERATIONAL | PATHS and old[k] != new.get(k)]
         elif old is not None and old != new:
             diffs.append(f"{part} {old} in the checkpoint, {new} now")
     if saved["tasks"] != record["tasks"]:
         gone = [t for t in saved["tasks"] if t not in record["tasks"]]
         added = [t for t in record["tasks"] if t not in saved["tasks"]]
-        diffs.append(f"tasks: the checkpoint has {', '.join(gone) or 'none'} that this run lacks and "
-                     f"lacks {', '.join(added) or 'none'}" if gone or added else "tasks in another order")
+        diffs.append(f"tasks: the checkpoint has {', '.join(gone) or 'none'} that this run lacks "
+                     f"and lacks {', '.join(added) or 'none'}"
+                     if gone or added else "tasks in another order")
     if diffs:
-        raise collect.UserError(f"{path} is from another run ({'; '.join(diffs)}); pass the same flags "
-                                "to continue it, or a new --out")
+        raise collect.UserError(f"{path} is from another run ({'; '.join(diffs)}); pass the same "
+                                "flags to continue it, or a new --out")
 
 
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
           eval_tasks=None, eval_targets=None, resume: bool = False):
-    """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write metrics.jsonl,
-    ckpt.pt and eval.json into the run folder `out` (rank 0). Returns the final evaluation (None
-    without one). Every stage trains through here:
+    """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write
+    metrics.jsonl, ckpt.pt and eval.json into the run folder `out` (rank 0). Returns the final
+    evaluation (None without one). Every stage trains through here:
 
       * freeze parameters (requires_grad=False) before calling: the optimizer gets exactly the
         trainable ones (`MDDT.configure_optimizer`, which decays only the trunk's matmul weights);
       * method: None (the plain MDDT) or a method of model.py, attached to the model (so it trains,
         checkpoints and moves with it), called `kwargs, aux = method(model, batch, task)` on every
         micro-batch: kwargs go to model.forward (prompt, prefix, mod), aux["loss"] is added to the
-        action loss (the pools' key term, EWC's penalty), aux["idx"] are the pools' selected keys,
-        counted for eq. 3. task: (B,) each sample's index into eval_tasks (L2M-oracle routes by it);
+        action loss (the pools' key term, EWC's penalty); task (B,): each sample's index into
+        eval_tasks (L2M-oracle routes by it);
       * record: what the checkpoint records about the run beside the loop settings (e.g. its stage);
       * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks).
     Under torchrun `model` is wrapped in DistributedDataParallel here.
@@ -382,27 +420,30 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     tasks = list(datasets)
     per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
     if rem or per_rank == 0:
-        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the processes "
-                                f"({world}) times --grad-accum ({cfg.grad_accum})")
+        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
+                                f"processes ({world}) times --grad-accum ({cfg.grad_accum})")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     bf16 = cfg.bf16 and bf16_available(device)
     model.to(device)
     raw = model  # the MDDT itself, for loss/act/state_dict; `model` may become its DDP wrapper
     optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
-    data_rng = np.random.default_rng(cfg.seed)  # the same stream on every rank: the same global batch
-    torch.manual_seed(cfg.seed + rank)          # dropout: each rank its own masks
+    # the same stream on every rank: the same global batch
+    data_rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed + rank)  # dropout: each rank its own masks
     eval_tasks = eval_tasks or tasks
     eval_targets = eval_targets or datasets
     # each training task's index into eval_tasks: the `task` a method sees (L2M-oracle's modulator)
-    task_ids = torch.tensor([eval_tasks.index(t) if t in eval_tasks else i for i, t in enumerate(tasks)])
+    task_ids = torch.tensor([eval_tasks.index(t) if t in eval_tasks else i
+                             for i, t in enumerate(tasks)])
     stage = record is not None  # a stage's run (it has a config.json), not one task of a sequence
-    record = {**(record or {}), "train": dataclasses.asdict(cfg), "model": dataclasses.asdict(raw.cfg),
-              "tasks": tasks}
+    record = {**(record or {}), "train": dataclasses.asdict(cfg),
+              "model": dataclasses.asdict(raw.cfg), "tasks": tasks}
     step = 0
     if ckpt_path.exists():
         if not resume:
-            raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, or a new --out")
+            raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, "
+                                    "or a new --out")
         ckpt = collect.read_checkpoint(ckpt_path, device)
         check_compatible(ckpt["config"], record, ckpt_path)
         raw.load_state_dict(ckpt["model"])
@@ -410,7 +451,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         step = ckpt["step"]
         data_rng.bit_generator.state = ckpt["rng"]["data"]
         random.setstate(ckpt["rng"]["python"])
-        if len(ckpt["rng"]["torch"]) == world:  # a different process count gets fresh dropout streams
+        # a different process count gets fresh dropout streams
+        if len(ckpt["rng"]["torch"]) == world:
             cpu_state, cuda_state = ckpt["rng"]["torch"][rank]
             torch.set_rng_state(cpu_state.cpu())
             if cuda_state is not None and device.type == "cuda":
@@ -424,14 +466,16 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         if stage:
             collect.write_json(out / "config.json", {**record, "world_size": world, "bf16": bf16})
     if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(model, [device] if device.type == "cuda" else None)
+        model = torch.nn.parallel.DistributedDataParallel(
+            model, [device] if device.type == "cuda" else None)
     params = [p for g in optimizer.param_groups for p in g["params"]]
 
     def action_loss(mb, kw):  # -> the action loss (CE, or MSE for the DT) on one micro-batch
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             pred = model(**mb, **kw)
         return raw.loss(pred.float(), mb["actions"], mb["act_mask"])
-    # compile the plain MDDT step (pre-training, full fine-tuning); the methods' hooks change per batch
+    # compile the plain MDDT step (pre-training, full fine-tuning);
+    # the methods' hooks change per batch
     if cfg.compile and method is None:
         action_loss = torch.compile(action_loss, dynamic=False)
 
@@ -443,8 +487,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     def run_eval():
         ev = None
         if rank == 0 and cfg.eval_episodes > 0:
-            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes, cfg.seed + EVAL_SEED_OFFSET,
-                          device, bf16, method, label=f"eval @ {step}")
+            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes,
+                          cfg.seed + EVAL_SEED_OFFSET, device, bf16, method, label=f"eval @ {step}")
             ev["step"] = step
             log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
             collect.write_json(out / "eval.json", ev)
@@ -468,20 +512,21 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             for g in optimizer.param_groups:
                 g["lr"] = lr
             batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, context, data_rng)
-            n_valid = float((batch["act_dim"] * context).sum())  # action tokens with a loss, whole batch
-            stats = torch.zeros(2, device=device)                # action loss, the method's aux loss
+            # action tokens with a loss, whole batch
+            n_valid = float((batch["act_dim"] * context).sum())
+            # action loss, the method's aux loss
+            stats = torch.zeros(2, device=device)
             # 2) forward and backward over this rank's micro-batches
             for a in range(cfg.grad_accum):
                 i = rank * cfg.grad_accum + a
                 part = {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
                 mb = to_tensors(part, device)
                 kw, aux = method(raw, mb, task_ids[part["task"]].to(device)) if method else ({}, {})
-                if "idx" in aux:  # the pools count their selections while training (eq. 3)
-                    method.update_counts(aux["idx"])
                 sync = a == cfg.grad_accum - 1 or world == 1
                 with (nullcontext() if sync else model.no_sync()):
                     loss = action_loss(mb, kw)
-                    # this micro-batch's share of the global mean; DDP averages over ranks, hence * world
+                    # this micro-batch's share of the global mean;
+                    # DDP averages over ranks, hence * world
                     w = float(part["act_dim"].sum()) * context / n_valid
                     total = loss * w * world
                     stats[0] += loss.detach() * w
@@ -497,9 +542,9 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             if not (math.isfinite(loss_value) and math.isfinite(grad_value)):
                 bad = loss_value if not math.isfinite(loss_value) else grad_value
                 what = "loss" if not math.isfinite(loss_value) else "gradient norm"
-                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} at step "
-                                        f"{step + 1}; lower --lr or check the data (the last checkpoint "
-                                        "is untouched)")
+                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} "
+                                        f"at step {step + 1}; lower --lr or check the data "
+                                        "(the last checkpoint is untouched)")
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
@@ -508,7 +553,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             if step % cfg.log_every == 0 or step == cfg.steps:
                 dt = time.time() - t_log
                 entry = {"step": step, "loss": window_loss / window_steps, "lr": lr,
-                         "grad_norm": grad_value, "tokens_per_s": round(tokens_per_step * window_steps / dt),
+                         "grad_norm": grad_value,
+                         "tokens_per_s": round(tokens_per_step * window_steps / dt),
                          "steps_per_s": round(window_steps / dt, 3)}
                 if method is not None:
                     entry["aux_loss"] = float(stats[1])
@@ -521,15 +567,16 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             if evaluate_now:
                 run_eval()
                 t_log = time.time()
-            if world > 1:  # every rank must stop at the same update, as they all write the checkpoint
+            # every rank must stop at the same update, as they all write the checkpoint
+            if world > 1:
                 stopping = torch.tensor([float(stop["signal"])], device=device)
                 dist.all_reduce(stopping)
                 stop["signal"] = bool(stopping.item())
             if step % cfg.ckpt_every == 0 or evaluate_now or stop["signal"] or step == cfg.steps:
                 checkpoint()
             if stop["signal"]:
-                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, continue "
-                              "with --resume")
+                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, "
+                              "continue with --resume")
     finally:
         signal.signal(signal.SIGTERM, previous)
     # the end (also of a resumed, finished run): evaluate unless the last evaluation is of this step
@@ -553,23 +600,25 @@ def _json_lines(path: Path) -> list[str]:
 
 
 def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
-    """Per-dim mean and std of the unified state, each task weighted by its expected share of a batch
-    (`batch_counts`: half per domain, even over a domain's tasks); dims a task lacks count as its zeros,
-    as the model sees them."""
+    """Per-dim mean and std of the unified state, each task weighted by its expected share of a
+    batch (`batch_counts`: half per domain, even over a domain's tasks); dims a task lacks count as
+    its zeros, as the model sees them."""
     n_dom = len({d.spec.domain for d in datasets})
-    per_dom = {dom: sum(d.spec.domain == dom for d in datasets) for dom in {d.spec.domain for d in datasets}}
+    per_dom = {dom: sum(d.spec.domain == dom for d in datasets)
+               for dom in {d.spec.domain for d in datasets}}
     mean, sq = np.zeros(collect.STATE_DIM), np.zeros(collect.STATE_DIM)
     for d in datasets:
         w = 1.0 / (n_dom * per_dom[d.spec.domain])
-        x = np.asarray(d.observations[:: max(1, len(d) // 100_000)], np.float64)  # a strided sample suffices
+        # a strided sample suffices
+        x = np.asarray(d.observations[:: max(1, len(d) // 100_000)], np.float64)
         mean[d.spec.index] += w * x.mean(0)
         sq[d.spec.index] += w * (x ** 2).mean(0)
     return mean.astype(np.float32), np.sqrt(np.maximum(sq - mean ** 2, 0)).astype(np.float32)
 
 
 def build_model(run: PretrainConfig, datasets: dict, seed: int = 0) -> M.MDDT:
-    """A fresh MDDT of run.model_size, seeded by `seed` (the same initial weights on every rank); with
-    run.state_norm its state scale comes from the training data."""
+    """A fresh MDDT of run.model_size, seeded by `seed` (the same initial weights on every rank);
+    with run.state_norm its state scale comes from the training data."""
     torch.manual_seed(seed)
     net = M.MDDT(M.config_for(run.model_size, dropout=run.dropout, context=run.context,
                               action_head=run.action_head, embed_ln=run.embed_ln,
@@ -580,7 +629,8 @@ def build_model(run: PretrainConfig, datasets: dict, seed: int = 0) -> M.MDDT:
 
 
 def load_pretrained(path, device="cpu") -> M.MDDT:
-    """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of `export_weights`)."""
+    """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of
+    `export_weights`)."""
     ckpt = collect.read_checkpoint(path, device)
     config = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else {}
     stage = config.get("stage", "pretrain") if "model" in config and "model" in ckpt else None
@@ -591,14 +641,17 @@ def load_pretrained(path, device="cpu") -> M.MDDT:
     return M.from_checkpoint(ckpt).to(device)
 
 
-# The small pre-trained MDDT ships in the repository (weights only, bf16): the base of the small studies.
-SHIPPED = {"small": Path(__file__).resolve().parent / "results/small/pretrain/model.pt"}
+# The small pre-trained MDDT ships in the repository (weights only, bf16):
+# the base of the small studies.
+SHIPPED = {"small": Path(__file__).resolve().parent / "results/small/model.pt"}
 
 
 def export_weights(ckpt_path, out_path) -> str:
-    """ckpt.pt -> weights in bf16 and the config, without optimizer or RNG state (a few MB); -> its sha256."""
+    """ckpt.pt -> weights in bf16 and the config, without optimizer or RNG state (a few MB);
+    -> its sha256."""
     ckpt = collect.read_checkpoint(ckpt_path)
-    keep = ("state_mean", "state_std")  # the state scale stays fp32: bf16's 3 digits would shift positions
+    # the state scale stays fp32: bf16's 3 digits would shift positions
+    keep = ("state_mean", "state_std")
     small = {"model": {k: v.bfloat16() if v.is_floating_point() and not k.endswith(keep) else v
                        for k, v in ckpt["model"].items()},
              "config": ckpt["config"], "step": ckpt["step"]}
@@ -606,23 +659,27 @@ def export_weights(ckpt_path, out_path) -> str:
     return hashlib.sha256(Path(out_path).read_bytes()).hexdigest()
 
 
-# ----------------------------------------------------------------------------------------------------
+# --------------------------------------------------------------------------------------------------
 
 def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> None:
-    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x); its help shows the default
-    and each preset's value. argparse's default is None = not given (so presets can fill it in).
-    types: field -> type where the default (None) does not tell it; choices: field -> allowed values."""
+    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x); its help shows the
+    default and each preset's value. argparse's default is None = not given (so presets can fill
+    it in). types: field -> type where the default (None) does not tell it;
+    choices: field -> allowed values."""
     types, choices = types or {}, choices or {}
     for f in dataclasses.fields(cls):
         name = "--" + f.name.replace("_", "-")
         kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
         by_preset = ", ".join(f"{p} {v[f.name]}" for p, v in presets.items() if f.name in v)
-        help = f"{f.metadata['help']} (default {f.default}" + (f"; {by_preset})" if by_preset else ")")
+        help = (f"{f.metadata['help']} (default {f.default}"
+                + (f"; {by_preset})" if by_preset else ")"))
         help = help.replace("%", "%%")
         if kind is bool:
-            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None, help=help)
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None,
+                                help=help)
         else:
-            parser.add_argument(name, type=kind, default=None, choices=choices.get(f.name), help=help)
+            parser.add_argument(name, type=kind, default=None, choices=choices.get(f.name),
+                                help=help)
 
 
 def make_config(cls, args, preset: dict):
@@ -634,7 +691,8 @@ def make_config(cls, args, preset: dict):
     for f in dataclasses.fields(cls):
         value, low = getattr(cfg, f.name), f.metadata.get("low")
         if low is not None and value is not None and value < low:
-            raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, not {value}")
+            raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, "
+                                    f"not {value}")
     return cfg
 
 
@@ -645,20 +703,22 @@ def add_preset_flag(parser, presets: dict, what: str) -> None:
 
 
 def writable_folder(path) -> Path:
-    """`path`, once known to be a folder this process can make or write into; else one UserError. Checked
-    before any work, so a bad --out never costs a run; nothing is created here."""
+    """`path`, once known to be a folder this process can make or write into; else one UserError.
+    Checked before any work, so a bad --out never costs a run; nothing is created here."""
     path, probe = Path(path), Path(path)
     while not probe.exists() and probe != probe.parent:  # the nearest part of the path that exists
         probe = probe.parent
     if not probe.is_dir():
         raise collect.UserError(f"--out {path}: {probe} is a file, not a folder; pass a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
-        raise collect.UserError(f"--out {path}: {probe} is not writable; pass a folder you can write")
+        raise collect.UserError(f"--out {path}: {probe} is not writable; "
+                                "pass a folder you can write")
     return path
 
 
 def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
-    """dataclass defaults < --preset < flags. Every PretrainConfig and TrainConfig field is a --flag."""
+    """dataclass defaults < --preset < flags.
+    Every PretrainConfig and TrainConfig field is a --flag."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; paper: the "
                                 "paper's settings (the dataclass defaults)")
@@ -686,7 +746,8 @@ def main(argv=None):
     net = build_model(run, datasets, loop.seed)
     if rank == 0:
         print(f"pretrain: {M.n_params(net) / 1e6:.2f}M parameters, {len(tasks)} tasks, "
-              f"{sum(len(d) for d in datasets.values()):,} transitions -> {run.out}", file=sys.stderr)
+              f"{sum(len(d) for d in datasets.values()):,} transitions -> {run.out}",
+              file=sys.stderr)
     record = {"stage": "pretrain", "run": dataclasses.asdict(run)}
     ev = train(net, None, datasets, loop, run.out, record=record, resume=args.resume)
     if ev is not None and rank == 0:

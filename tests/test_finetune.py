@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def cli(script, *args, timeout=300):
-    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
 
 
 @pytest.fixture(scope="session")
@@ -46,7 +46,8 @@ def tensors(net):
 def test_frozen_stay_bitwise_trainable_change(base, tmp_path, method):
     data, ckpt = base
     before = tensors(pretrain.load_pretrained(ckpt))
-    cfg = finetune.FinetuneConfig(steps=3, batch_size=8, eval_every=0, eval_episodes=0, bf16=False, lr=1e-2)
+    cfg = finetune.FinetuneConfig(steps=3, batch_size=8, eval_every=0, eval_episodes=0, bf16=False,
+                                  lr=1e-2)
     out = tmp_path / method
     ev = finetune.run(method, ["hammer-v3"], cfg, str(ckpt), str(data), out)
     net = finetune.load_finetuned(out / "finetuned.pt")
@@ -65,12 +66,15 @@ def test_frozen_stay_bitwise_trainable_change(base, tmp_path, method):
         assert new and trained == {k for k in new if k in trained} and trained
         assert any(not torch.equal(after[k], torch.zeros_like(after[k])) for k in trained)
     expected = {"ft": lambda k: True, "ft-head": lambda k: k.startswith("head."),
-                "ft-last+head": lambda k: k.startswith(("head.", "ln_f.", f"blocks.{net.cfg.n_layer - 1}."))}
-    buffers = {k for k, _ in net.named_buffers()}  # e.g. the state scale: data statistics, never trained
+                "ft-last+head": lambda k: k.startswith(("head.", "ln_f.",
+                                                        f"blocks.{net.cfg.n_layer - 1}."))}
+    # e.g. the state scale: data statistics, never trained
+    buffers = {k for k, _ in net.named_buffers()}
     if method in expected:
         assert trained == {k for k in before if expected[method](k) and k not in buffers}
     t, total = ev["trainable_params"], sum(v.numel() for k, v in after.items() if k not in buffers)
-    assert t == sum(after[k].numel() for k in trained) and ev["trainable_fraction"] == pytest.approx(t / total)
+    assert (t == sum(after[k].numel() for k in trained)
+            and ev["trainable_fraction"] == pytest.approx(t / total))
 
 
 def test_count_params_and_paper_fractions():
@@ -89,9 +93,11 @@ def test_bad_input_one_line(base, tmp_path):
     """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
     data, ckpt = base
     ok = ["--method", "lora", "--tasks", "hammer", "--pretrained", str(ckpt), "--data", str(data)]
-    full = tmp_path / "full"  # a full fine-tuning run: its ckpt.pt and its finetuned.pt are no bases
-    finetune.run("ft", ["hammer-v3"], finetune.FinetuneConfig(steps=2, batch_size=8, eval_episodes=0,
-                                                              bf16=False), str(ckpt), str(data), full)
+    # a full fine-tuning run: its ckpt.pt and its finetuned.pt are no bases
+    full = tmp_path / "full"
+    finetune.run("ft", ["hammer-v3"],
+                 finetune.FinetuneConfig(steps=2, batch_size=8, eval_episodes=0, bf16=False),
+                 str(ckpt), str(data), full)
     a_file = tmp_path / "a_file"
     a_file.write_text("")
     small = M.MDDT(M.config_for("tiny", act_dim=4))  # an action space of 4 dims cannot take 6
@@ -101,15 +107,18 @@ def test_bad_input_one_line(base, tmp_path):
     collect.write_dataset(data, "walker-walk", *collect.collect_random("walker-walk", 1, 0))
     (tmp_path / "torn.pt").write_bytes(ckpt.read_bytes()[:1000])
     cases = [
-        (["--method", "loraa", "--tasks", "hammer", "--pretrained", str(ckpt)], "valid methods: ft, ft-head"),
+        (["--method", "loraa", "--tasks", "hammer", "--pretrained", str(ckpt)],
+         "valid methods: ft, ft-head"),
         ([*ok[:4], "--pretrained", str(tmp_path / "nope.pt")], "no pre-trained checkpoint"),
         ([*ok, "--pretrained", str(tmp_path / "torn.pt")], "unreadable checkpoint"),
-        ([*ok, "--pretrained", str(full / "ckpt.pt")], "a finetune checkpoint, not a pre-trained MDDT"),
+        ([*ok, "--pretrained", str(full / "ckpt.pt")],
+         "a finetune checkpoint, not a pre-trained MDDT"),
         ([*ok, "--pretrained", str(full / "finetuned.pt")], "not a checkpoint of pretrain.py"),
-        (["--method", "lora", "--tasks", "cheetah-run", "--pretrained", str(ckpt), "--data", str(data)],
-         "no dataset for 1 of 1 tasks"),
-        (["--method", "lora", "--tasks", "walker-walk", "--pretrained", str(tmp_path / "mw_only.pt"),
-          "--data", str(data)], "walker-walk lies outside the pre-trained model's spaces"),
+        (["--method", "lora", "--tasks", "cheetah-run", "--pretrained", str(ckpt),
+          "--data", str(data)], "no dataset for 1 of 1 tasks"),
+        (["--method", "lora", "--tasks", "walker-walk",
+          "--pretrained", str(tmp_path / "mw_only.pt"), "--data", str(data)],
+         "walker-walk lies outside the pre-trained model's spaces"),
         ([*ok, "--steps", "-4"], "--steps must be at least 1, not -4"),
         ([*ok, "--steps", "0"], "--steps must be at least 1, not 0"),
         ([*ok, "--batch-size", "0"], "--batch-size must be at least 1, not 0"),
@@ -177,29 +186,34 @@ def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     from the checkpoint."""
     data, ckpt = base
     cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=0, eval_episodes=1, bf16=False)
-    ev = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data), tmp_path)
+    ev = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
+                      tmp_path)
     assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and ev["trainable_fraction"] == 1.0
-    steps = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    steps = [json.loads(line)["step"]
+             for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert max(steps) == 10  # round(8 * 0.625 * 2)
     state = torch.load(tmp_path / "finetuned.pt", weights_only=True)
     assert (state["pretrained"]["sha256"] is None) == (method == "ft-mt-scratch")
     net = finetune.load_finetuned(tmp_path / "finetuned.pt")
     pre = pretrain.load_pretrained(ckpt).state_dict()
-    moved = {k: (net.state_dict()[k] - v).abs().max().item() for k, v in pre.items() if v.is_floating_point()}
+    moved = {k: (net.state_dict()[k] - v).abs().max().item()
+             for k, v in pre.items() if v.is_floating_point()}
     assert max(moved.values()) > 0  # every weight trains
-    if method == "ft-mt-scratch":  # fresh weights: far from the pre-trained ones, not a few updates away
+    # fresh weights: far from the pre-trained ones, not a few updates away
+    if method == "ft-mt-scratch":
         assert moved["blocks.0.attn.q.weight"] > 0.05
 
 
 def test_shipped_weights_are_the_default_base(base, tmp_path, monkeypatch):
-    """export_weights: bf16 weights + config, a fraction of ckpt.pt, loading as the same model up to bf16
-    rounding (the state scale exactly); with no runs/<preset>/pretrain/ckpt.pt, finetune/continual start
-    from the shipped file."""
+    """export_weights: bf16 weights + config, a fraction of ckpt.pt, loading as the same model up to
+    bf16 rounding (the state scale exactly); with no runs/<preset>/pretrain/ckpt.pt,
+    finetune/continual start from the shipped file."""
     _, ckpt = base
     shipped = tmp_path / "model.pt"
     digest = pretrain.export_weights(ckpt, shipped)
     assert len(digest) == 64 and shipped.stat().st_size < ckpt.stat().st_size / 2
-    a, b = pretrain.load_pretrained(ckpt).state_dict(), pretrain.load_pretrained(shipped).state_dict()
+    a, b = (pretrain.load_pretrained(ckpt).state_dict(),
+            pretrain.load_pretrained(shipped).state_dict())
     for k in a:
         assert b[k].dtype == a[k].dtype
         tol = 0 if k in ("state_mean", "state_std") else 1e-2 * float(a[k].abs().max()) + 1e-6

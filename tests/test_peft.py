@@ -312,14 +312,12 @@ def test_only_the_method_trains(name):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if "idx" in aux:
-            method.update_counts(aux["idx"])
     for k, v in model.state_dict().items():
         assert torch.equal(v, base[k]), k
     for k, v in method.named_parameters():
         assert not torch.equal(v, before[k]), k
-    if isinstance(method, (ModulationPool, PromptPool)):
-        assert method.counts.sum() == 3 * 8 * method.top_k
+    if isinstance(method, (ModulationPool, PromptPool)):  # the pools count their own selections
+        assert method.counts.sum() == (0 if getattr(method, "oracle", False) else 3 * 8 * method.top_k)
 
 
 def test_unknown_names_list_the_valid_ones():

@@ -1,5 +1,6 @@
-"""Pre-training: the command line end to end, exact resume after a kill, data parallel = one process,
-and bad input as one clear line. Real simulators and real (tiny) datasets made by collect.py."""
+"""Pre-training: the command line end to end, exact resume after a kill, data parallel = one
+process, and bad input as one clear line. Real simulators and real (tiny) datasets made by
+collect.py."""
 import hashlib
 import json
 import os
@@ -17,9 +18,11 @@ import collect
 import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS = "reach-v3,button-press-v3,point_mass-easy"  # two Meta-World tasks (4 act dims), one DMControl (2)
+# two Meta-World tasks (4 act dims), one DMControl (2)
+TASKS = "reach-v3,button-press-v3,point_mass-easy"
 # a few fast updates: tiny model, small batch, every step logged, no evaluation unless a test asks
-FAST = ["--tasks", TASKS, "--preset", "tiny", "--batch-size", "24", "--log-every", "1", "--eval-episodes", "0"]
+FAST = ["--tasks", TASKS, "--preset", "tiny", "--batch-size", "24", "--log-every", "1",
+        "--eval-episodes", "0"]
 
 
 @pytest.fixture(scope="session")
@@ -34,8 +37,9 @@ def data(tmp_path_factory):
     return root
 
 
-# One thread per process: a tiny model gains nothing from two, a shared 2-core machine makes two threads
-# spin (10x slower), and the bitwise comparisons below should not depend on how a busy machine splits work.
+# One thread per process: a tiny model gains nothing from two, a shared 2-core machine makes two
+# threads spin (10x slower), and the bitwise comparisons below should not depend on how a busy
+# machine splits work.
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
@@ -63,23 +67,28 @@ def assert_one_line_error(r, *fragments):
 
 def test_config_layers_and_even_batches(data):
     run, loop, _ = pretrain.parse_config(["--preset", "paper"])
-    paper = (run.model_size, loop.batch_size, loop.steps, loop.lr, loop.warmup_steps, loop.grad_clip,
-             run.dropout)
+    paper = (run.model_size, loop.batch_size, loop.steps, loop.lr, loop.warmup_steps,
+             loop.grad_clip, run.dropout)
     assert paper == ("40M", 1024, 1_000_000, 1e-4, 4000, 0.25, 0.2)
     assert (run.data, run.out) == ("data/paper", "runs/paper/pretrain")
     run, loop, _ = pretrain.parse_config([])  # the default preset of every stage: small
     assert (run.model_size, run.data, run.out) == ("small", "data/small", "runs/small/pretrain")
-    run, loop, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16", "--tasks", "reach"])
-    assert (run.model_size, loop.steps, loop.batch_size, loop.bf16, run.suite) == ("tiny", 7, 64, False, None)
+    run, loop, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16",
+                                          "--tasks", "reach"])
+    assert ((run.model_size, loop.steps, loop.batch_size, loop.bf16, run.suite)
+            == ("tiny", 7, 64, False, None))
     # warm-up is linear from ~0, the cosine ends at min_lr
     cfg = pretrain.TrainConfig(steps=100, warmup_steps=10, lr=1e-3, min_lr=1e-6)
-    assert pretrain.lr_at(0, cfg) == pytest.approx(1e-4) and pretrain.lr_at(9, cfg) == pytest.approx(1e-3)
-    assert pretrain.lr_at(100, cfg) == pytest.approx(1e-6) and pretrain.lr_at(55, cfg) == pytest.approx(5.005e-4)
+    assert (pretrain.lr_at(0, cfg) == pytest.approx(1e-4)
+            and pretrain.lr_at(9, cfg) == pytest.approx(1e-3))
+    assert (pretrain.lr_at(100, cfg) == pytest.approx(1e-6)
+            and pretrain.lr_at(55, cfg) == pytest.approx(5.005e-4))
 
     ds = pretrain.load_datasets(TASKS.split(","), data)
     b = pretrain.sample_batch(list(ds.values()), 64, 5, np.random.default_rng(0))
-    dims, counts = np.unique(b["act_dim"], return_counts=True)  # Meta-World 4 dims (2 tasks), point_mass 2
-    assert dict(zip(dims, counts)) == {2: 32, 4: 32}              # half of the batch from each domain
+    # Meta-World 4 dims (2 tasks), point_mass 2
+    dims, counts = np.unique(b["act_dim"], return_counts=True)
+    assert dict(zip(dims, counts)) == {2: 32, 4: 32}  # half of the batch from each domain
     t = pretrain.to_tensors(b, "cpu")
     assert t["states"].shape == (64, 5, 204) and t["act_mask"].shape == (64, 6)
     assert (t["act_mask"].sum(1) == torch.from_numpy(b["act_dim"])).all()
@@ -93,13 +102,14 @@ def test_batch_counts_half_per_domain_even_within():
     for batch in (64, 65, 7):
         for _ in range(20):
             c = pretrain.batch_counts(fake, batch, rng)
-            assert c.sum() == batch and abs(c[:3].sum() - c[3]) <= 1          # domains: half each (+-1)
-            assert c[:3].max() - c[:3].min() <= 1                              # tasks: even within
-    assert list(pretrain.batch_counts(fake[:3], 9, rng)) == [3, 3, 3]           # one domain: even over tasks
+            assert c.sum() == batch and abs(c[:3].sum() - c[3]) <= 1  # domains: half each (+-1)
+            assert c[:3].max() - c[:3].min() <= 1                      # tasks: even within
+    assert list(pretrain.batch_counts(fake[:3], 9, rng)) == [3, 3, 3]  # one domain: even over tasks
 
 
 def test_state_stats_weight_tasks_as_batches_do():
-    """Two Meta-World tasks and one DMControl task: the domains weigh 1/2 each, as in batch_counts."""
+    """Two Meta-World tasks and one DMControl task: the domains weigh 1/2 each, as in
+    batch_counts."""
     class Fake:
         def __init__(self, task, value):
             self.spec = collect.task_spec(task)
@@ -107,23 +117,27 @@ def test_state_stats_weight_tasks_as_batches_do():
 
         def __len__(self):
             return 10
-    mean, std = pretrain.state_stats([Fake("reach", 1.0), Fake("push", 3.0), Fake("walker-walk", 5.0)])
+    mean, std = pretrain.state_stats([Fake("reach", 1.0), Fake("push", 3.0),
+                                      Fake("walker-walk", 5.0)])
     assert mean[0] == pytest.approx(0.25 * 1 + 0.25 * 3 + 0.5 * 5)  # dim 0: all three tasks
-    assert mean[100] == 0 and std[100] == 0                            # no task has dim 100
+    assert mean[100] == 0 and std[100] == 0                         # no task has dim 100
     dmc = collect.task_spec("walker-walk").index
-    only_dmc = dmc[dmc >= 39][0]                                        # a walker dim Meta-World lacks
+    only_dmc = dmc[dmc >= 39][0]                                    # a walker dim Meta-World lacks
     assert mean[only_dmc] == pytest.approx(2.5) and std[only_dmc] == pytest.approx(2.5)
 
 
 def test_compiled_step_equals_eager():
-    """--compile changes how the step runs, not what it computes: loss and gradients within 1e-5 (fp32)."""
+    """--compile changes how the step runs, not what it computes: loss and gradients within 1e-5
+    (fp32)."""
     import model as M
     torch.manual_seed(0)
     net = M.MDDT(M.config_for("tiny", dropout=0.0))
     g = torch.Generator().manual_seed(1)
-    mb = {"states": torch.randn(8, 5, 204, generator=g), "actions": torch.rand(8, 5, 6, generator=g) * 2 - 1,
+    mb = {"states": torch.randn(8, 5, 204, generator=g),
+          "actions": torch.rand(8, 5, 6, generator=g) * 2 - 1,
           "rewards": torch.rand(8, 5, generator=g), "rtg": torch.rand(8, 5, generator=g),
-          "timesteps": torch.arange(5).repeat(8, 1), "act_mask": torch.arange(6) < torch.tensor([4, 6] * 4)[:, None]}
+          "timesteps": torch.arange(5).repeat(8, 1),
+          "act_mask": torch.arange(6) < torch.tensor([4, 6] * 4)[:, None]}
 
     def step(mb):
         return net.loss(net(**mb), mb["actions"], mb["act_mask"])
@@ -141,18 +155,22 @@ def test_compiled_step_equals_eager():
 
 def test_tiny_preset_end_to_end(data, tmp_path):
     t0 = time.time()
-    r = cli("--tasks", TASKS, "--preset", "tiny", "--steps", "40", "--data", data, "--out", tmp_path)
+    r = cli("--tasks", TASKS, "--preset", "tiny", "--steps", "40", "--data", data,
+            "--out", tmp_path)
     assert r.returncode == 0, r.stderr
     assert time.time() - t0 < 120
     records = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     train = [x for x in records if "loss" in x]
     assert [x["step"] for x in train] == [10, 20, 30, 40]
     assert all({"lr", "tokens_per_s", "grad_norm"} <= x.keys() for x in train)
-    assert train[-1]["loss"] < train[0]["loss"] < np.log(64) + 0.1   # starts near uniform over 64 bins, learns
+    # starts near uniform over 64 bins, learns
+    assert train[-1]["loss"] < train[0]["loss"] < np.log(64) + 0.1
     ev = json.loads((tmp_path / "eval.json").read_text())
     assert ev["step"] == 40 and set(ev["tasks"]) == set(TASKS.split(","))
-    assert "success_rate" in ev["tasks"]["reach-v3"] and "normalized_score" in ev["tasks"]["point_mass-easy"]
-    assert {"metaworld_success_rate", "dmcontrol_normalized_score", "mean_return"} <= ev["aggregate"].keys()
+    assert ("success_rate" in ev["tasks"]["reach-v3"]
+            and "normalized_score" in ev["tasks"]["point_mass-easy"])
+    assert ({"metaworld_success_rate", "dmcontrol_normalized_score", "mean_return"}
+            <= ev["aggregate"].keys())
     assert ev["tasks"]["point_mass-easy"]["target_return"] == pytest.approx(
         json.loads((data / "dmcontrol/point_mass-easy/meta.json").read_text())["return_max"])
     assert [x for x in records if "eval" in x][0]["step"] == 40
@@ -179,8 +197,10 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
     def start_and_signal(sig, extra=()):
         """Start the run and send `sig` as soon as it has written a new checkpoint."""
         old = ckpt_mtime()
-        cmd = [sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out", str(out), *extra]
-        p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        cmd = [sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out", str(out),
+               *extra]
+        p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 90
         while time.time() < deadline and p.poll() is None and ckpt_mtime() == old:
             time.sleep(0.01)
@@ -192,9 +212,11 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
     assert rc == -signal.SIGKILL
     killed_at = torch.load(out / "ckpt.pt", weights_only=True)["step"]
     err, rc = start_and_signal(signal.SIGTERM, ["--resume"])
-    assert rc != 0 and "Traceback" not in err and "stopped by SIGTERM" in err.strip().splitlines()[-1], err
+    assert (rc != 0 and "Traceback" not in err
+            and "stopped by SIGTERM" in err.strip().splitlines()[-1]), err
     step = torch.load(out / "ckpt.pt", weights_only=True)["step"]
-    assert step > killed_at and max(losses(out)) == step  # SIGTERM checkpointed the step it stopped at
+    # SIGTERM checkpointed the step it stopped at
+    assert step > killed_at and max(losses(out)) == step
     r = cli(*args, "--out", out, "--resume")
     assert r.returncode == 0, r.stderr
     a, b = losses(tmp_path / "ref"), losses(out)
@@ -204,7 +226,8 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
 
 def test_two_processes_match_one(data, tmp_path):
     """torchrun with 2 gloo processes x 2 accumulation steps = 1 process, the same global batch."""
-    args = [*FAST, "--steps", "6", "--dropout", "0", "--history-drop", "0", "--no-bf16", "--data", data]
+    args = [*FAST, "--steps", "6", "--dropout", "0", "--history-drop", "0", "--no-bf16",
+            "--data", data]
     one = cli(*args, "--out", tmp_path / "one")
     assert one.returncode == 0, one.stderr
     two = cli(*args, "--out", tmp_path / "two", "--grad-accum", "2", "--eval-episodes", "1",
@@ -222,20 +245,26 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
     assert cli(*FAST, "--steps", "3", "--data", data, "--out", out).returncode == 0
     before = sha(out / "ckpt.pt")
 
-    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out, "--resume", "--model-size", "small")
+    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out, "--resume",
+            "--model-size", "small")
     assert_one_line_error(r, "from another run", "n-embd")
-    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out)   # no --resume: never overwrite a run
+    # no --resume: never overwrite a run
+    r = cli(*FAST, "--steps", "3", "--data", data, "--out", out)
     assert_one_line_error(r, "--resume")
     assert sha(out / "ckpt.pt") == before
 
-    r = cli(*FAST, "--tasks", TASKS + ",cartpole-balance,hammer", "--data", data, "--out", tmp_path / "x")
-    assert_one_line_error(r, "cartpole-balance", "hammer-v3", "collect.py --tasks hammer-v3 --policy scripted",
+    r = cli(*FAST, "--tasks", TASKS + ",cartpole-balance,hammer", "--data", data,
+            "--out", tmp_path / "x")
+    assert_one_line_error(r, "cartpole-balance", "hammer-v3",
+                          "collect.py --tasks hammer-v3 --policy scripted",
                           "collect.py --tasks cartpole-balance --policy sac")
     assert not (tmp_path / "x").exists()
 
     nan = tmp_path / "nan"
-    r = cli(*FAST, "--steps", "20", "--lr", "1e30", "--ckpt-every", "1", "--data", data, "--out", nan)
+    r = cli(*FAST, "--steps", "20", "--lr", "1e30", "--ckpt-every", "1", "--data", data,
+            "--out", nan)
     assert_one_line_error(r, "became", "lower --lr or check the data")
     bad_step = int(r.stderr.split(" at step ")[1].split(";")[0])
     ckpt = torch.load(nan / "ckpt.pt", weights_only=True)  # the last good checkpoint, readable
-    assert ckpt["step"] == bad_step - 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert (ckpt["step"] == bad_step - 1
+            and all(torch.isfinite(v).all() for v in ckpt["model"].values()))

@@ -1,13 +1,27 @@
 #!/usr/bin/env bash
-# The continual study of results/small (issue 5): all ten methods on CW10, 1 seed, preset small, one CPU
-# thread; ft, ewc, l2p-pt and L2M (with the paper's 100 identity keys) also score the 50 pre-training tasks
-# before and after (the 'before' score is computed once and shared).
+# The continual study of results/small (issue 13): all ten methods on CW10 and on DMC6, seed 0, preset
+# small, one CPU thread per process, from the shipped base (results/small/model.pt). ft, ewc, l2p-pt
+# and L2M with the paper's 100 identity keys also score the pre-training tasks before and after
+# (retention; the 'before' score is computed once per suite and shared). Runs go to
+# results/small/runs/continual/<suite>/<method>/; their small JSON outputs are committed as they
+# finish, and a rerun skips every run whose results.json is there.
+#   bash results/small/study_continual.sh [suite] [method ...]   # default: cw10 then dmc6, all methods
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
-python continual.py --method ft --suite cw10 --preset small --eval-pretrain
-python continual.py --method l2m --suite cw10 --preset small --eval-pretrain --identity-keys 100
-for m in ewc l2p-pt; do python continual.py --method "$m" --suite cw10 --preset small --eval-pretrain; done
-for m in l2m l2m-oracle ft-head ft-last+head l2p-pv2 l2p-pret l2; do
-  python continual.py --method "$m" --suite cw10 --preset small
+out=results/small/runs/continual
+suites=(cw10 dmc6)
+[ $# -gt 0 ] && { suites=("$1"); shift; }
+methods=("$@")
+[ ${#methods[@]} -gt 0 ] || methods=(l2m+identity ft ewc l2p-pt l2m l2m-oracle l2 l2p-pret l2p-pv2
+                                      ft-head ft-last+head)
+for suite in "${suites[@]}"; do
+  for m in "${methods[@]}"; do
+    case "$m" in
+      l2m+identity) python continual.py --method l2m --suite "$suite" --out "$out" --eval-pretrain \
+                      --identity-keys 100 ;;
+      ft|ewc|l2p-pt) python continual.py --method "$m" --suite "$suite" --out "$out" --eval-pretrain ;;
+      *) python continual.py --method "$m" --suite "$suite" --out "$out" ;;
+    esac
+  done
 done

@@ -1,11 +1,19 @@
 #!/usr/bin/env bash
-# The single-task study of results/small (issue 4): all eleven methods, 1 seed, preset small, one CPU thread,
-# on three tasks: hammer (CW10's first, hard), faucet-close (CW10, one a few hundred updates can learn, so
-# that methods can differ) and cartpole-swingup (DMC6, with 100K-step SAC data).
+# The single-task study of results/small (issue 13): the nine methods and the two multi-task baselines
+# on all of CW10 and DMC6, seed 0, preset small, one CPU thread per process, from the shipped base
+# (results/small/model.pt). Runs go to results/small/runs/finetune/<method>/<task>/; their small JSON
+# outputs are committed as they finish, and a rerun skips every run whose results.json is there.
+#   bash results/small/study_finetune.sh [method ...]   # default: all eleven, one after another
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
-tasks=hammer-v3,cartpole-swingup,faucet-close-v3
-for t in hammer-v3 cartpole-swingup; do python finetune.py --method all --task "$t" --preset small; done
-for m in ft-mt-pretrained ft-mt-scratch; do python finetune.py --method "$m" --task "$tasks" --preset small; done
-python finetune.py --method all --task faucet-close-v3 --preset small
+out=results/small/runs/finetune
+methods=("$@")
+[ ${#methods[@]} -gt 0 ] || methods=(ft lora adapters ia3 ft-last+head prompt-tuning prefix-tuning
+                                      p-tuning-v2 ft-head ft-mt-pretrained ft-mt-scratch)
+for m in "${methods[@]}"; do
+  case "$m" in
+    ft-mt-*) python finetune.py --method "$m" --suite cw10+dmc6 --out "$out" ;;
+    *) for suite in cw10 dmc6; do python finetune.py --method "$m" --suite "$suite" --out "$out"; done ;;
+  esac
+done
