@@ -944,8 +944,8 @@ def report_collection(data: Path, out: Path, written: list, notes: list) -> None
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
+                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--runs", default="runs",
                    help="folder holding the runs of pretrain.py, finetune.py and continual.py")
     p.add_argument("--out", default="results", help="where the tables (.md, .csv) and figures go")

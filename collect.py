@@ -812,7 +812,10 @@ def twin_q(p: dict, obs: torch.Tensor, act: torch.Tensor, cfg: SACConfig) -> tor
 
 
 # --------------------------------------------------------------------------------------------------
-# Adam (torch.optim.Adam's arithmetic, SB3's defaults) on lists of tensors
+# Adam (torch.optim.Adam's arithmetic, SB3's defaults) on lists of tensors. Kept over torch's own:
+# torch.optim.Adam.step always breaks the compiled graph, and inside the compiled update it ran at
+# 0.7-0.9x this one's updates/s (foreach or fused; `python bench.py --only sac_adam`, one thread);
+# torch's functional foreach Adam, which does fit the one graph, at 0.8-1.0x.
 
 class Adam:
     def __init__(self, params: list, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
@@ -1141,6 +1144,8 @@ SAC_PRESETS = {
     # mean 29, random 23); 100K steps (~23 min) gives 860 on cartpole-swingup
     "small": {"metaworld": dict(hidden=256, steps=100_000),
               "dmcontrol": dict(hidden=256, steps=50_000)},
+    # seconds: for tests and `reproduce.sh tiny`, where SAC only has to run, not to learn
+    "tiny": {"metaworld": dict(hidden=64, steps=2_000), "dmcontrol": dict(hidden=64, steps=2_000)},
 }
 # SACConfig fields that only change speed: a run may resume with other values of these
 SPEED_FIELDS = ("compile", "bf16", "threads")

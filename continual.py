@@ -1,21 +1,23 @@
-"""Stage 4 of the L2M pipeline: continual fine-tuning, tasks one after another \
-(paper sections 2.2 and 3.3,
-appendix 'Continual Fine-Tuning').
+"""Stage 4 of the L2M pipeline: continual fine-tuning, tasks one after another.
+
+Paper sections 2.2 and 3.3 and appendix 'Continual Fine-Tuning'.
 
     python continual.py --method l2m --suite dmc6
-    python continual.py --method l2m --suite cw10 --preset small --eval-pretrain --identity-keys 100
+    python continual.py --method l2m --suite cw10 --eval-pretrain --identity-keys 100
     python continual.py --method ewc --suite cw10 --ewc-lambda 1e3
 
 Methods: `l2m` (Learning-to-Modulate: a pool of keys with LoRA modulators, selected per sample by
 the similarity of a state query, eqs. 2-4), `l2m-oracle` (one modulator per task, chosen by the task
-index), the L2P prompt pools `l2p-pt`, `l2p-pret`, `l2p-pv2`, and full-model baselines `ft`,
+index), the L2P prompt pools `l2p-pt`, `l2p-pret`, `l2p-pv2`, and the full-model baselines `ft`,
 `ft-head`, `ft-last+head`, `ewc`, `l2`. After each task every task of the sequence is evaluated;
 `results.json` holds the performance matrix (row i: after task i; column j: task j), the final
-average, and per-task forgetting (right after its own training minus at the end, as
-Wolczyk et al. 2021). `--eval-pretrain` also scores the pre-training tasks before and after; with
-`--identity-keys 100` L2M adds 100 keys that mean 'no modulation', trained on the pre-training
-data first (task-agnostic retention, section 3.3).
-Killed runs resume: finished tasks are kept, the current one continues from its checkpoint.
+average, and per-task forgetting (right after its own training minus at the end, as Wolczyk et al.
+2021). `--eval-pretrain` also scores the pre-training tasks before and after; with
+`--identity-keys 100` L2M adds 100 keys that mean 'no modulation', trained on the pre-training data
+first (task-agnostic retention, section 3.3). Runs go to OUT/<suite or tasks>/<method>/, with a
+`config.json` as finetune.py's: the same seed gives the same run bit for bit, a killed run resumes
+exactly (finished tasks are kept, the current one continues from its checkpoint), and a finished
+run is reused only by the same command.
 """
 from __future__ import annotations
 
@@ -294,7 +296,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
+                               formatter_class=collect.HelpFormatter)
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
     p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined "
                    "with '+' (default dmc6 when --tasks is not given)")

@@ -1,22 +1,21 @@
-"""Stage 3 of the L2M pipeline: adapt the pre-trained MDDT to one new task at a time \
-(paper section 3.2,
-appendices 'Methods' and 'Single-Task Fine-Tuning').
+"""Stage 3 of the L2M pipeline: adapt the pre-trained MDDT to one new task at a time.
 
-    python finetune.py --method lora --task hammer-v3 --pretrained runs/pretrain/small/ckpt.pt
-    # every method on every CW10 task
-    python finetune.py --method all --suite cw10 --preset small
-    # one model on all tasks at once
-    python finetune.py --method ft-mt-pretrained --suite cw10+dmc6
-    # trainable parameters, no training
-    python finetune.py --method lora --count-params --preset paper
+Paper section 3.2 and appendices 'Methods' and 'Single-Task Fine-Tuning'.
+
+    python finetune.py --method lora --tasks hammer               # the preset small's base and data
+    python finetune.py --method all --suite cw10                  # every method on every CW10 task
+    python finetune.py --method ft-mt-pretrained --suite cw10+dmc6  # one model on all tasks at once
+    python finetune.py --method lora --count-params --preset paper  # trainable parameters only
 
 Methods: full fine-tuning (`ft`), the action head only (`ft-head`), the last block and the head
 (`ft-last+head`), and the parameter-efficient ones of model.py (`adapters`, `lora`, `ia3`,
 `prompt-tuning`, `prefix-tuning`, `p-tuning-v2`) that keep the pre-trained model frozen; plus the
 multi-task baselines `ft-mt-scratch` and `ft-mt-pretrained`. Each run writes into
-OUT/<method>/<task>/ `metrics.jsonl`, `eval.json` (with `trainable_params` and `trainable_fraction`)
-and `finetuned.pt`, which holds only what trained plus the pre-trained checkpoint's path and sha256
-(`load_finetuned` refuses a different base).
+OUT/<method>/<task>/: `config.json` (what the run computes from: method, tasks, settings, the base's
+sha256, the datasets' hashes), `metrics.jsonl`, `eval.json`, `finetuned.pt` (only what trained, and
+the base it needs), and last `results.json` (the final evaluation with `trainable_params` and
+`trainable_fraction`), which marks the run finished. A finished run is reused only by the same
+command; one with other settings in the same folder is refused, naming the flag that differs.
 """
 from __future__ import annotations
 
@@ -73,9 +72,9 @@ class FinetuneConfig:
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
     # ~3 min per task and method on one CPU core (~12 updates/s at batch 64, the small model): 0.5%
-    # of the paper's samples, so 10x its learning rates. On hammer (10 episodes): FT 0.8 success after
-    # 500 updates, LoRA (the authors' small init) 0.2 after 1000 and 0.8 after 2000; at 30x FT fell
-    # to 0.2 after 1000
+    # of the paper's samples, so 10x its learning rates. On hammer (10 episodes): FT 0.8 success
+    # after 500 updates, LoRA (the authors' small init) 0.2 after 1000 and 0.8 after 2000; at 30x
+    # FT fell to 0.2 after 1000
     "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0),
     "paper": dict(),
 }
@@ -303,7 +302,8 @@ def stage_paths(args, stage: str) -> tuple[str, str, Path]:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
+                               formatter_class=collect.HelpFormatter)
     p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all' "
                    "(the nine single-task methods)")
     p.add_argument("--tasks", "--task", help="comma-separated tasks, e.g. hammer-v3, fine-tuned "

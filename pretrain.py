@@ -1,21 +1,19 @@
-"""Stage 2 of the L2M pipeline: pre-train the Multi-Domain Decision Transformer, \
-evaluate it online.
+"""Stage 2 of the L2M pipeline: pre-train the Multi-Domain Decision Transformer, evaluate it.
 
 The MDDT (paper section 2.3) learns from the offline datasets of many tasks at once, with the
 settings of appendix 'Pre-training'; evaluation rolls out every task in its real environment.
 
-    python pretrain.py --suite mt40+dmc10 --preset small      # data/small -> runs/small/pretrain
-    python pretrain.py --suite mt40 --out runs/pretrain/mt40  # cross-domain ablation's base model
-    # single-domain DT
-    python pretrain.py --suite mt40 --action-head mse --out runs/pretrain/mt40-mse
-    torchrun --standalone --nproc_per_node 4 pretrain.py --suite mt40+dmc10 \\
-        --out runs/pretrain/paper
+    python pretrain.py --preset small              # MT40+DMC10: data/small -> runs/small/pretrain
+    python pretrain.py --suite mt40 --out runs/small/pretrain-mt40  # cross-domain ablation's base
+    python pretrain.py --suite mt40 --action-head mse --out runs/small/pretrain-mt40-dt  # the DT
+    torchrun --standalone --nproc_per_node 4 pretrain.py --preset paper
 
-Writes into --out: `metrics.jsonl` (one JSON object per logged step and per evaluation), `eval.json`
-(the latest evaluation: per task and aggregated), `config.json`, and `ckpt.pt` (model, optimizer,
-step, RNG states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues
-a killed run exactly; SIGTERM (what schedulers send before preempting) writes a checkpoint first.
-Later stages reuse `train`, `evaluate` and `load_pretrained`.
+Writes into --out: `config.json` (stage, run and loop settings, model, tasks), `metrics.jsonl` (one
+JSON object per logged step and per evaluation), `eval.json` (the latest evaluation: per task and
+aggregated) and `ckpt.pt` (model, optimizer, step, RNG states, config; read it with
+`torch.load(path, weights_only=True)`). `--resume` continues a killed run exactly; SIGTERM (what
+schedulers send before preempting) writes a checkpoint first. Every later stage trains with
+`train`, evaluates with `evaluate` and starts from `load_pretrained`.
 """
 from __future__ import annotations
 
@@ -393,6 +391,15 @@ def check_compatible(saved: dict, record: dict, path) -> None:
                                 "flags to continue it, or a new --out")
 
 
+def micro_batch(cfg: TrainConfig, world: int) -> int:
+    """Sequences per micro-batch: the batch split over `world` processes and --grad-accum steps."""
+    per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
+    if rem or per_rank == 0:
+        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
+                                f"processes ({world}) times --grad-accum ({cfg.grad_accum})")
+    return per_rank
+
+
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
           eval_tasks=None, eval_targets=None, resume: bool = False):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write
@@ -418,10 +425,7 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     out = Path(out)
     ckpt_path, metrics_path = out / "ckpt.pt", out / "metrics.jsonl"
     tasks = list(datasets)
-    per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
-    if rem or per_rank == 0:
-        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
-                                f"processes ({world}) times --grad-accum ({cfg.grad_accum})")
+    per_rank = micro_batch(cfg, world)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     bf16 = cfg.bf16 and bf16_available(device)
@@ -719,7 +723,8 @@ def writable_folder(path) -> Path:
 def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
     """dataclass defaults < --preset < flags.
     Every PretrainConfig and TrainConfig field is a --flag."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
+                               formatter_class=collect.HelpFormatter)
     add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; paper: the "
                                 "paper's settings (the dataclass defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
@@ -740,6 +745,7 @@ def main(argv=None):
     run, loop, args = parse_config(argv)
     tasks = collect.resolve_tasks(run.suite, run.tasks)
     rank = int(os.environ.get("RANK", 0))
+    micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
     if rank == 0:
         writable_folder(run.out)
     datasets = load_datasets(tasks, run.data, run.suite, args.preset)

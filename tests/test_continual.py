@@ -263,3 +263,49 @@ def test_atomic_write_keeps_the_old_file_when_a_write_dies(tmp_path):
         collect.atomic_write(path, dies)
     assert torch.equal(torch.load(path, weights_only=True)["a"], torch.ones(2))
     assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]  # no temporary file left behind
+
+
+def test_bad_input_table(base, tmp_path):
+    """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
+    data, ckpt = base
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    ok = ["--method", "l2m", "--tasks", ",".join(SEQ), "--pretrained", ckpt, "--data", data,
+          "--preset", "tiny"]
+    cases = [
+        (["--method", "l2n"], "valid methods: l2m, l2m-oracle"),
+        ([*ok, "--steps", 0], "--steps must be at least 1, not 0"),
+        ([*ok, "--batch-size", -1], "--batch-size must be at least 1"),
+        ([*ok, "--eval-episodes", 0], "--eval-episodes must be at least 1"),
+        ([*ok, "--pool-size", 0], "--pool-size must be at least 1"),
+        ([*ok, "--pool-size", "x"], "argument --pool-size: invalid int value"),
+        ([*ok, "--query-token", "statez"], "query token must join"),
+        ([*ok, "--query-layer", "top"], "argument --query-layer: invalid choice"),
+        ([*ok, "--query-history", 0], "--query-history must be at least 1"),
+        ([*ok, "--fisher-batches", 0], "--fisher-batches must be at least 1"),
+        ([*ok, "--ewc-lambda=-1"], "--ewc-lambda must be at least 0.0"),
+        ([*ok, "--lr=-1e-3"], "--lr must be at least 0.0"),
+        ([*ok, "--method", "ft", "--identity-keys", 5], "--identity-keys are L2M's"),
+        ([*ok, "--suite", "cw11"], "give exactly one of --suite and --tasks"),
+        ([*ok[:2], "--suite", "cw11", *ok[4:]], "unknown suite 'cw11'"),
+        ([*ok, "--tasks", ","], "task"),
+        ([*ok, "--tasks", "reach,walker-walk"], "no dataset for 1 of 2 tasks"),
+        ([*ok, "--pretrained", tmp_path / "none.pt"], "no pre-trained checkpoint"),
+        ([*ok, "--out", a_file], "is a file, not a folder"),
+        ([*ok, "--preset", "huge"], "argument --preset: invalid choice"),
+    ]
+    for args, msg in cases:
+        out = [] if "--out" in args else ["--out", tmp_path / "runs"]
+        r = cli(*args, *out, timeout=120)
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_oracle_scores_pretraining_tasks_without_a_modulator(base, tmp_path):
+    """L2M-oracle's pool has one modulator per task of the sequence; the pre-training tasks have none,
+    so --eval-pretrain scores them with the unmodulated model (no IndexError)."""
+    data, ckpt = base
+    res = continual.run("l2m-oracle", SEQ, tiny_cfg(), str(ckpt), str(data), tmp_path / "o",
+                        eval_pretrain=True)
+    assert res["pretrain_after"] == res["pretrain_before"]  # the frozen base, unmodulated: the same

@@ -268,3 +268,32 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
     ckpt = torch.load(nan / "ckpt.pt", weights_only=True)  # the last good checkpoint, readable
     assert (ckpt["step"] == bad_step - 1
             and all(torch.isfinite(v).all() for v in ckpt["model"].values()))
+
+
+def test_bad_input_table(data, tmp_path):
+    """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    ok = [*FAST, "--data", data]
+    cases = [
+        ([*ok, "--steps", 0], "--steps must be at least 1, not 0"),
+        ([*ok, "--batch-size", -2], "--batch-size must be at least 1"),
+        ([*ok, "--batch-size", 7, "--grad-accum", 2], "must be a multiple of the processes (1) times"),
+        ([*ok, "--ckpt-every", 0], "--ckpt-every must be at least 1"),
+        ([*ok, "--log-every", 0], "--log-every must be at least 1"),
+        ([*ok, "--eval-every=-5"], "--eval-every must be at least 0"),
+        ([*ok, "--context", 0], "--context must be at least 1"),
+        ([*ok, "--dropout=-0.1"], "--dropout must be at least 0.0"),
+        ([*ok, "--model-size", "1B"], "argument --model-size: invalid choice"),
+        ([*ok, "--steps", "ten"], "argument --steps: invalid int value"),
+        ([*ok, "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+        ([*ok, "--tasks", "reach,nope"], "unknown task 'nope'"),
+        ([*ok, "--out", a_file], "is a file, not a folder"),
+        ([*ok, "--out", a_file / "run"], "is a file, not a folder"),
+    ]
+    for args, msg in cases:
+        out = [] if "--out" in args else ["--out", tmp_path / "run"]
+        r = cli(*args, *out)
+        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "run").exists()

@@ -10,6 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 out=results/small/runs/continual
+base=(--pretrained results/small/model.pt)  # the shipped base, whatever runs/small/pretrain holds
 suites=(cw10 dmc6)
 [ $# -gt 0 ] && { suites=("$1"); shift; }
 methods=("$@")
@@ -18,10 +19,11 @@ methods=("$@")
 for suite in "${suites[@]}"; do
   for m in "${methods[@]}"; do
     case "$m" in
-      l2m+identity) python continual.py --method l2m --suite "$suite" --out "$out" --eval-pretrain \
-                      --identity-keys 100 ;;
-      ft|ewc|l2p-pt) python continual.py --method "$m" --suite "$suite" --out "$out" --eval-pretrain ;;
-      *) python continual.py --method "$m" --suite "$suite" --out "$out" ;;
+      l2m+identity) python continual.py --method l2m --suite "$suite" --out "$out" "${base[@]}" \
+                      --eval-pretrain --identity-keys 100 ;;
+      ft|ewc|l2p-pt) python continual.py --method "$m" --suite "$suite" --out "$out" "${base[@]}" \
+                       --eval-pretrain ;;
+      *) python continual.py --method "$m" --suite "$suite" --out "$out" "${base[@]}" ;;
     esac
   done
 done

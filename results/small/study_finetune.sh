@@ -8,12 +8,15 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 out=results/small/runs/finetune
+base=(--pretrained results/small/model.pt)  # the shipped base, whatever runs/small/pretrain holds
 methods=("$@")
 [ ${#methods[@]} -gt 0 ] || methods=(ft lora adapters ia3 ft-last+head prompt-tuning prefix-tuning
                                       p-tuning-v2 ft-head ft-mt-pretrained ft-mt-scratch)
 for m in "${methods[@]}"; do
   case "$m" in
-    ft-mt-*) python finetune.py --method "$m" --suite cw10+dmc6 --out "$out" ;;
-    *) for suite in cw10 dmc6; do python finetune.py --method "$m" --suite "$suite" --out "$out"; done ;;
+    ft-mt-*) python finetune.py --method "$m" --suite cw10+dmc6 --out "$out" "${base[@]}" ;;
+    *) for suite in cw10 dmc6; do
+         python finetune.py --method "$m" --suite "$suite" --out "$out" "${base[@]}"
+       done ;;
   esac
 done
