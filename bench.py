@@ -57,8 +57,10 @@ def best_of(fns: dict, rounds=3, min_time=0.5):
 
 
 def bench_env():
-    """Environment steps/s: the bare simulator, our unified-state wrapper, and scripted collection."""
-    raw = collect.make_env("push-v3").env   # the same simulator, configured alike, without our wrapper
+    """Environment steps/s: the bare simulator, our unified-state wrapper, and scripted
+    collection."""
+    # the same simulator, configured alike, without our wrapper
+    raw = collect.make_env("push-v3").env
     ours = collect.make_env("push-v3")
     dmc, ours_dmc = collect.make_env("walker-walk").env, collect.make_env("walker-walk")
     a4, a6 = np.zeros(4), np.zeros(6)
@@ -81,7 +83,8 @@ def bench_env():
 
 
 def make_big_dataset(folder: Path, n=10_000_000, task="push-v3"):
-    """A synthetic 10M-transition Meta-World dataset written straight to disk (never all in memory)."""
+    """A synthetic 10M-transition Meta-World dataset written straight to disk (never all in
+    memory)."""
     spec = collect.task_spec(task)
     path = folder / spec.domain / spec.name
     path.mkdir(parents=True, exist_ok=True)
@@ -94,7 +97,8 @@ def make_big_dataset(folder: Path, n=10_000_000, task="push-v3"):
             block[:] = rng.uniform(-1, 1, block.shape)
         arr.flush()
     np.save(path / "episode_ends.npy", np.arange(200, n + 1, 200, dtype=np.int64))
-    (path / "meta.json").write_text(json.dumps({"task": spec.name, "collector": "bench", "return_max": 1.0}))
+    (path / "meta.json").write_text(json.dumps({"task": spec.name, "collector": "bench",
+                                                "return_max": 1.0}))
     return path
 
 
@@ -234,27 +238,29 @@ def bench_sac_adam(widths=(256, 1024), batch=256, min_time=1.0):
     return out
 
 
-# ---- the MDDT: training throughput, action decoding, evaluation (model.py, pretrain.py) ----------------
+# ---- the MDDT: training throughput, action decoding, evaluation (model.py, pretrain.py) ----------
 
 def mddt_inputs(B, T=5, act_dims=(4, 6, 1, 2, 6), seed=0):
     """Random MDDT inputs: B sequences of T timesteps, tasks with these action dims in turn."""
     g = torch.Generator().manual_seed(seed)
     dims = torch.tensor(act_dims)[torch.arange(B) % len(act_dims)]
-    return {"states": torch.randn(B, T, 204, generator=g), "actions": torch.rand(B, T, 6, generator=g) * 2 - 1,
+    return {"states": torch.randn(B, T, 204, generator=g),
+            "actions": torch.rand(B, T, 6, generator=g) * 2 - 1,
             "rewards": torch.rand(B, T, generator=g), "rtg": torch.rand(B, T, generator=g),
             "timesteps": torch.randint(0, 200, (B, T), generator=g).sort(1).values,
             "act_mask": torch.arange(6) < dims[:, None]}
 
 
 def matmul_peak(dtype, n=4096):
-    """This machine's matmul FLOP/s in `dtype`: the ceiling the training figures are a fraction of."""
+    """This machine's matmul FLOP/s in `dtype`: the ceiling the training figures are a fraction
+    of."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     return 2 * n ** 3 * timed(lambda: a @ b, min_time=2.0)
 
 
 def train_flops_per_token(cfg):
-    """6 N per token for the matmuls (forward + backward; N = trunk and head weights) plus attention's
-    QK^T and AV (12 L T d per token with T = 45 tokens), nanoGPT's estimate."""
+    """6 N per token for the matmuls (forward + backward; N = trunk and head weights) plus
+    attention's QK^T and AV (12 L T d per token with T = 45 tokens), nanoGPT's estimate."""
     import model as M
     d, L, T = cfg.n_embd, cfg.n_layer, cfg.context * M.TOKENS_PER_STEP
     n_matmul = L * 12 * d * d + d * cfg.state_dim + d * cfg.n_bins
@@ -262,8 +268,9 @@ def train_flops_per_token(cfg):
 
 
 def bench_train(sizes=("small", "40M"), batch=32, loop=None):
-    """Training tokens/s of the MDDT at each size in fp32 and under bf16 autocast, and the matmul FLOP/s
-    that means (train_flops_per_token) as a fraction of this machine's measured peak in the same dtype."""
+    """Training tokens/s of the MDDT at each size in fp32 and under bf16 autocast, and the matmul
+    FLOP/s that means (train_flops_per_token) as a fraction of this machine's measured peak in the
+    same dtype."""
     import model as M
     out, peaks = [], {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
     for size in sizes:
@@ -280,7 +287,8 @@ def bench_train(sizes=("small", "40M"), batch=32, loop=None):
                 opt.step()
                 opt.zero_grad(set_to_none=True)
             tokens_per_s = timed(step, min_time=3.0) * B * T * M.TOKENS_PER_STEP
-            out.append({"size": size, "n_layer": cfg.n_layer, "n_head": cfg.n_head, "n_embd": cfg.n_embd, "batch": B,
+            out.append({"size": size, "n_layer": cfg.n_layer, "n_head": cfg.n_head,
+                        "n_embd": cfg.n_embd, "batch": B,
                         "dtype": dtype, "tokens_per_s": tokens_per_s,
                         "peak_fraction": tokens_per_s * train_flops_per_token(cfg) / peaks[dtype]})
     return {"train": out, "matmul_peak_flops": peaks, **bench_train_loop(**(loop or {}))}
@@ -295,16 +303,16 @@ def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -
         arrays = {"observations": rng.normal(size=(ends[-1], spec.obs_dim)).astype(np.float32),
                   "actions": rng.uniform(-1, 1, (ends[-1], spec.act_dim)).astype(np.float32),
                   "rewards": rng.uniform(0, 1, ends[-1]).astype(np.float32), "episode_ends": ends}
-        out[task] = collect.load_dataset(collect.write_dataset(root, task, arrays, {"collector": "random"}))
+        out[task] = collect.load_dataset(collect.write_dataset(root, task, arrays,
+                                                               {"collector": "random"}))
     return out
 
 
 def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1, 2)):
-    """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward, clip,
-    optimizer, logging), at the `tiny` and `small` presets' shapes and dropout, on two tasks of two
-    domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and --compile;
-    at 1 and 2 threads. Each is timed over its last steps
-    (compiling excluded)."""
+    """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward,
+    clip, optimizer, logging), at the `tiny` and `small` presets' shapes and dropout, on two tasks
+    of two domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and
+    --compile; at 1 and 2 threads. Each is timed over its last steps (compiling excluded)."""
     import pretrain
     bf16 = pretrain.bf16_available(torch.device("cpu"))
     rows = []
@@ -318,56 +326,67 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
                     run = pretrain.PretrainConfig(model_size=size, suite=None,
                                                   dropout=preset.get("dropout", 0.2),
                                                   history_drop=preset.get("history_drop", 0.0))
-                    loop = pretrain.TrainConfig(steps=steps, batch_size=batch, lr=1e-4, warmup_steps=10,
-                                                eval_episodes=0, log_every=steps // 3,
-                                                ckpt_every=10**9, threads=n_threads, bf16=bf16,
+                    loop = pretrain.TrainConfig(steps=steps, batch_size=batch, lr=1e-4,
+                                                warmup_steps=10, eval_episodes=0,
+                                                log_every=steps // 3, ckpt_every=10**9,
+                                                threads=n_threads, bf16=bf16,
                                                 compile=variant == "compiled")
                     net = pretrain.build_model(run, datasets)
                     pretrain.train(net, None, datasets, loop, out)
-                    last = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()][-1]
-                    rows.append({"size": size, "batch": batch, "threads": n_threads, "variant": variant,
-                                 "dtype": used_dtype(), "steps_per_s": last["steps_per_s"],
+                    last = [json.loads(l)
+                            for l in (out / "metrics.jsonl").read_text().splitlines()][-1]
+                    rows.append({"size": size, "batch": batch, "threads": n_threads,
+                                 "variant": variant, "dtype": used_dtype(),
+                                 "steps_per_s": last["steps_per_s"],
                                  "tokens_per_s": last["tokens_per_s"]})
     torch.set_num_threads(1)
     return {"loop": rows}
 
 
 def used_dtype() -> str:
-    """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16), else fp32."""
+    """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16),
+    else fp32."""
     import pretrain
     return "bf16" if pretrain.bf16_available(torch.device("cpu")) else "fp32"
 
 
 def bench_decode(size="small", n_envs=50):
     """One environment step's actions for n_envs environments: batched KV-cached `act` against one
-    environment at a time recomputing the whole context for every action dim (how the authors' code acts),
-    both in fp32 and both under bf16 autocast (evaluate()'s default where AMX or a GPU has bf16)."""
+    environment at a time recomputing the whole context for every action dim (how the authors' code
+    acts), both in fp32 and both under bf16 autocast (evaluate()'s default where AMX or a GPU has
+    bf16)."""
     import model as M
     net = M.MDDT(M.config_for(size)).eval()
     B, T = n_envs, 5
     x = mddt_inputs(B, T)
     one = [{k: v[i:i + 1] for k, v in x.items()} for i in range(B)]
-    assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))  # same actions
+    # same actions
+    assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))
     out = {"size": size, "envs": B}
     for dtype in ("fp32", "bf16"):
         with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
             batched = timed(lambda: net.act(**x))
             single = timed(lambda: [net.act_reference(**o) for o in one], min_time=3.0)
-        out |= {f"{dtype}_batched_cached_steps_per_s": batched, f"{dtype}_one_at_a_time_steps_per_s": single,
+        out |= {f"{dtype}_batched_cached_steps_per_s": batched,
+                f"{dtype}_one_at_a_time_steps_per_s": single,
                 f"{dtype}_speedup": batched / single}
     # the share of the work the cache can remove: rows through the trunk per environment step
     k = x["act_mask"].sum(1).float().mean().item()
     ctx = T * M.TOKENS_PER_STEP
-    out["token_rows_ratio"] = k * ctx / (ctx - 7 + k - 1)  # full window per dim vs 38-token prefix + k-1 actions
+    # full window per dim vs 38-token prefix + k-1 actions
+    out["token_rows_ratio"] = k * ctx / (ctx - 7 + k - 1)
     out["dtype_used"] = used_dtype()
-    out["speedup"] = out[f"{used_dtype()}_speedup"]  # the headline: the dtype evaluation uses on this CPU
+    # the headline: the dtype evaluation uses on this CPU
+    out["speedup"] = out[f"{used_dtype()}_speedup"]
     return out
 
 
-def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "drawer-open-v3", "button-press-v3"),
+def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "drawer-open-v3",
+                                    "button-press-v3"),
                episodes=10):
-    """End-to-end evaluation (pretrain.evaluate: environments + KV-cached decoding) in environment steps/s,
-    as a fraction of stepping the same environments with random actions (the simulator's limit)."""
+    """End-to-end evaluation (pretrain.evaluate: environments + KV-cached decoding) in environment
+    steps/s, as a fraction of stepping the same environments with random actions (the simulator's
+    limit)."""
     import model as M
     import pretrain
     net = M.MDDT(M.config_for(size))
@@ -383,19 +402,21 @@ def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "d
     out = {"size": size, "envs": len(names), "sim_steps_per_s": sim}
     for dtype in ("fp32", "bf16"):
         t0 = time.perf_counter()
-        pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0, bf16=dtype == "bf16",
-                          label="bench eval")
+        pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0,
+                          bf16=dtype == "bf16", label="bench eval")
         out[f"{dtype}_eval_steps_per_s"] = steps / (time.perf_counter() - t0)
         out[f"{dtype}_eval_sim_fraction"] = out[f"{dtype}_eval_steps_per_s"] / sim
     out["dtype_used"] = used_dtype()
-    out["eval_sim_fraction"] = out[f"{used_dtype()}_eval_sim_fraction"]  # the headline: the dtype in use
+    # the headline: the dtype in use
+    out["eval_sim_fraction"] = out[f"{used_dtype()}_eval_sim_fraction"]
     return out
 
 
 def bench_l2m(size="small", batch=128, n_envs=50):
-    """What the modulation pool costs (continual.py): an L2M training step (query, key selection, a different
-    LoRA per sample) and L2M decoding, each relative to plain single-task LoRA (finetune.py) on the same model,
-    batch and inputs. The ratio is the price of task-agnostic routing over knowing the task."""
+    """What the modulation pool costs (continual.py): an L2M training step (query, key selection, a
+    different LoRA per sample) and L2M decoding, each relative to plain single-task LoRA
+    (finetune.py) on the same model, batch and inputs. The ratio is the price of task-agnostic
+    routing over knowing the task."""
     import continual
     import finetune
     import model as M
@@ -436,29 +457,38 @@ def bench_l2m(size="small", batch=128, n_envs=50):
                      "l2m_decode_steps_per_s": lambda: decode("l2m")}, min_time=2.0)
     nets["l2m"][0].peft.eval()
     picked = nets["l2m"][0].peft(nets["l2m"][0], x)[1]["idx"].unique().numel()
-    return {"size": size, "batch": batch, "envs": n_envs, "dtype": "bf16", **rates, "l2m_keys_used_in_decode": picked,
-            "l2m_train_step_cost_vs_lora": rates["lora_train_steps_per_s"] / rates["l2m_train_steps_per_s"],
-            "l2m_decode_cost_vs_lora": rates["lora_decode_steps_per_s"] / rates["l2m_decode_steps_per_s"]}
+    return {"size": size, "batch": batch, "envs": n_envs, "dtype": "bf16", **rates,
+            "l2m_keys_used_in_decode": picked,
+            "l2m_train_step_cost_vs_lora":
+                rates["lora_train_steps_per_s"] / rates["l2m_train_steps_per_s"],
+            "l2m_decode_cost_vs_lora":
+                rates["lora_decode_steps_per_s"] / rates["l2m_decode_steps_per_s"]}
 
 
 
 
-# The imitation check: scripted data -> a single-task MDDT -> closed-loop success. What `small` is built on.
-LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)  # collect.py's defaults
-# the recipe of the small preset (standardised states, history dropout 0.5, no dropout) on the tiny model
-LEARN_TRAIN = dict(model_size="tiny", steps=6000, batch_size=64, lr=1e-3, warmup_steps=500, dropout=0.0,
-                   state_norm=True, history_drop=0.5, threads=1, eval_episodes=0, log_every=500, ckpt_every=10**9)
+# The imitation check: scripted data -> a single-task MDDT -> closed-loop success. What `small` is
+# built on.
+# collect.py's defaults
+LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)
+# the recipe of the small preset (standardised states, history dropout 0.5, no dropout) on the tiny
+# model
+LEARN_TRAIN = dict(model_size="tiny", steps=6000, batch_size=64, lr=1e-3, warmup_steps=500,
+                   dropout=0.0, state_norm=True, history_drop=0.5, threads=1, eval_episodes=0,
+                   log_every=500, ckpt_every=10**9)
 
 
-RUN_FIELDS = {"model_size", "action_head", "dropout", "embed_ln", "history_drop", "state_norm", "context"}
+RUN_FIELDS = {"model_size", "action_head", "dropout", "embed_ln", "history_drop", "state_norm",
+              "context"}
 
 
-def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-open-v3", "door-open-v3",
-                       "push-v3", "hammer-v3", "peg-unplug-side-v3"), episodes=20, overrides=None, data_root=None):
-    """For each Meta-World task: collect scripted data (LEARN_DATA), train a single-task MDDT (LEARN_TRAIN
-    with `overrides`, any TrainConfig field or a LEARN_DATA key), then evaluate `episodes` episodes from
-    seeds the data never used. Reports success (last step, the authors'; any step), return, updates and
-    the CPU seconds of the whole task, data collection included."""
+def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-open-v3",
+                       "door-open-v3", "push-v3", "hammer-v3", "peg-unplug-side-v3"),
+                episodes=20, overrides=None, data_root=None):
+    """For each Meta-World task: collect scripted data (LEARN_DATA), train a single-task MDDT
+    (LEARN_TRAIN with `overrides`, any TrainConfig field or a LEARN_DATA key), then evaluate
+    `episodes` episodes from seeds the data never used. Reports success (last step, the authors';
+    any step), return, updates and the CPU seconds of the whole task, data collection included."""
     import pretrain
     overrides = dict(overrides or {})
     data_cfg = {k: overrides.pop(k, v) for k, v in LEARN_DATA.items()}
@@ -466,13 +496,16 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
     for task in tasks:
         task = collect.canonical_task(task)
         if collect.domain_of(task) != "metaworld":
-            raise collect.UserError(f"bench learn uses Meta-World's scripted experts; {task} is not Meta-World")
+            raise collect.UserError(f"bench learn uses Meta-World's scripted experts; "
+                                    f"{task} is not Meta-World")
         with tempfile.TemporaryDirectory() as tmp:
             cpu0, wall0 = time.process_time(), time.perf_counter()
             root = Path(data_root or tmp)
             if not collect.is_complete(root, task):
-                arrays, info = collect.collect_scripted(task, data_cfg["episodes"], 0, data_cfg["noise_start"],
-                                                        data_cfg["noise_end"], data_cfg["noise_frac"])
+                arrays, info = collect.collect_scripted(task, data_cfg["episodes"], 0,
+                                                        data_cfg["noise_start"],
+                                                        data_cfg["noise_end"],
+                                                        data_cfg["noise_frac"])
                 info["success_rate"] = arrays.pop("success_rate")
                 collect.write_dataset(root, task, arrays, info)
             spec = collect.task_spec(task)
@@ -482,19 +515,23 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
             loop = pretrain.TrainConfig(**{k: v for k, v in values.items() if k not in RUN_FIELDS})
             net = pretrain.build_model(run, datasets, loop.seed)
             pretrain.train(net, None, datasets, loop, Path(tmp) / "run")
-            ev = pretrain.evaluate(net, [task], datasets, episodes, pretrain.EVAL_SEED_OFFSET, label=task)["tasks"][task]
-            rows.append({"task": task, "success": ev["success_rate"], "success_any": ev["success_rate_any"],
-                         "return": ev["return"], "data_return_mean": datasets[task].meta["return_mean"],
+            ev = pretrain.evaluate(net, [task], datasets, episodes, pretrain.EVAL_SEED_OFFSET,
+                                   label=task)["tasks"][task]
+            rows.append({"task": task, "success": ev["success_rate"],
+                         "success_any": ev["success_rate_any"], "return": ev["return"],
+                         "data_return_mean": datasets[task].meta["return_mean"],
                          "updates": loop.steps, "cpu_s": time.process_time() - cpu0,
                          "wall_s": time.perf_counter() - wall0})
-            print(f"learn {task}: success {ev['success_rate']:.2f} (any step {ev['success_rate_any']:.2f}) "
+            print(f"learn {task}: success {ev['success_rate']:.2f} "
+                  f"(any step {ev['success_rate_any']:.2f}) "
                   f"return {ev['return']:.0f} in {rows[-1]['cpu_s']:.0f} CPU s", file=sys.stderr)
-    return {"data": data_cfg, "train": {**LEARN_TRAIN, **overrides}, "episodes": episodes, "tasks": rows,
-            "mean_success": float(np.mean([r["success"] for r in rows]))}
+    return {"data": data_cfg, "train": {**LEARN_TRAIN, **overrides}, "episodes": episodes,
+            "tasks": rows, "mean_success": float(np.mean([r["success"] for r in rows]))}
 
 
 def parse_overrides(text: str) -> dict:
-    """'steps=500,lr=3e-4,state_norm=1' -> typed values (by TrainConfig's field types; data keys: numbers)."""
+    """'steps=500,lr=3e-4,state_norm=1' -> typed values (by TrainConfig's field types; data keys:
+    numbers)."""
     import pretrain
     types = {f.name: type(f.default) for cls in (pretrain.PretrainConfig, pretrain.TrainConfig)
              for f in dataclasses.fields(cls) if f.default is not None}
@@ -503,9 +540,10 @@ def parse_overrides(text: str) -> dict:
         k, _, v = item.partition("=")
         kind = types.get(k.strip(), float if k.strip() in LEARN_DATA else None)
         if kind is None or not v:
-            raise collect.UserError(f"--set {item!r}: expected key=value with a TrainConfig field or "
-                                    f"{', '.join(LEARN_DATA)}")
-        out[k.strip()] = v.strip().lower() in ("1", "true", "yes") if kind is bool else kind(v.strip())
+            raise collect.UserError(f"--set {item!r}: expected key=value with a TrainConfig "
+                                    f"field or {', '.join(LEARN_DATA)}")
+        out[k.strip()] = (v.strip().lower() in ("1", "true", "yes") if kind is bool
+                          else kind(v.strip()))
     if "episodes" in out:
         out["episodes"] = int(out["episodes"])
     return out

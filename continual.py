@@ -271,7 +271,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             # the last finished
             net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
         matrix.append(collect.read_json(sub / "done.json")["row"])
-        eta = (time.time() - t_seq) / trained * (len(tasks) - i - 1) if trained else None
+        left = len(tasks) - i - 1
+        eta = (time.time() - t_seq) / trained * left if trained and left else None
         print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
               + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
               file=sys.stderr)

@@ -175,7 +175,7 @@ def to_tensors(batch: dict, device) -> dict:
 SAC_MINUTES = {"small": 9}  # per DMControl task on one CPU core (collect.py --policy sac, measured)
 
 
-def load_datasets(tasks: list[str], data: str, suite: str | None = None, preset: str | None = None):
+def load_datasets(tasks: list[str], data: str, preset: str | None = None):
     """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and
     the collect.py commands that make them (collect.py skips complete tasks: a command is safe to
     rerun)."""
@@ -184,11 +184,14 @@ def load_datasets(tasks: list[str], data: str, suite: str | None = None, preset:
     if missing:
         policy = {"metaworld": "--policy scripted",
                   "dmcontrol": "--policy sac" + (f" --preset {preset}" if preset else "")}
-        suites = [s for s in (suite or "").lower().split("+") if s in collect.SUITES]
-        groups = {f"--suite {s}": [t for t in collect.SUITES[s] if t in missing] for s in suites}
-        groups = {sel: ts for sel, ts in groups.items() if ts}
-        for domain in policy:  # anything not covered by a suite: --tasks lists
+        groups = {}  # a --suite for each whole suite that is missing (the largest first)
+        for name, members in sorted(collect.SUITES.items(), key=lambda kv: -len(kv[1])):
             covered = {t for g in groups.values() for t in g}
+            one_domain = len({collect.domain_of(t) for t in members}) == 1
+            if one_domain and set(members) <= set(missing) - covered:
+                groups[f"--suite {name}"] = members
+        covered = {t for g in groups.values() for t in g}
+        for domain in policy:  # anything not covered by a suite: --tasks lists
             rest = [t for t in missing if collect.domain_of(t) == domain and t not in covered]
             if rest:
                 groups[f"--tasks {','.join(rest)}"] = rest
@@ -748,7 +751,7 @@ def main(argv=None):
     micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
     if rank == 0:
         writable_folder(run.out)
-    datasets = load_datasets(tasks, run.data, run.suite, args.preset)
+    datasets = load_datasets(tasks, run.data, args.preset)
     net = build_model(run, datasets, loop.seed)
     if rank == 0:
         print(f"pretrain: {M.n_params(net) / 1e6:.2f}M parameters, {len(tasks)} tasks, "
