@@ -268,7 +268,10 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             trained += 1
         elif (i == len(tasks) - 1
               or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists()):
-            # the last finished
+            # the last finished task: the model, pool and anchor continue from its state
+            if not (sub / "state.pt").exists():
+                raise collect.UserError(f"{sub}: done.json without state.pt (a run copied without "
+                                        f"its .pt files) cannot continue; remove {out} to rerun it")
             net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
         matrix.append(collect.read_json(sub / "done.json")["row"])
         left = len(tasks) - i - 1

@@ -303,8 +303,8 @@ def test_bad_input_table(base, tmp_path):
 
 
 def test_oracle_scores_pretraining_tasks_without_a_modulator(base, tmp_path):
-    """L2M-oracle's pool has one modulator per task of the sequence; the pre-training tasks have none,
-    so --eval-pretrain scores them with the unmodulated model (no IndexError)."""
+    """L2M-oracle's pool has one modulator per task of the sequence; the pre-training tasks have
+    none, so --eval-pretrain scores them with the unmodulated model (no IndexError)."""
     data, ckpt = base
     res = continual.run("l2m-oracle", SEQ, tiny_cfg(), str(ckpt), str(data), tmp_path / "o",
                         eval_pretrain=True)

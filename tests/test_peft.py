@@ -317,7 +317,8 @@ def test_only_the_method_trains(name):
     for k, v in method.named_parameters():
         assert not torch.equal(v, before[k]), k
     if isinstance(method, (ModulationPool, PromptPool)):  # the pools count their own selections
-        assert method.counts.sum() == (0 if getattr(method, "oracle", False) else 3 * 8 * method.top_k)
+        expected = 0 if getattr(method, "oracle", False) else 3 * 8 * method.top_k
+        assert method.counts.sum() == expected
 
 
 def test_unknown_names_list_the_valid_ones():
