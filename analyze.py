@@ -971,6 +971,7 @@ def main(argv=None):
                                 "--runs")
     if args.tsne_checkpoint and not args.data:
         raise collect.UserError("--tsne-checkpoint needs --data, the datasets of its sequences")
+    collect.check_writable(out, [out])
     written, notes = [], []
     runs = find_runs(root, notes)
     if args.data:

@@ -542,8 +542,12 @@ def parse_overrides(text: str) -> dict:
         if kind is None or not v:
             raise collect.UserError(f"--set {item!r}: expected key=value with a TrainConfig "
                                     f"field or {', '.join(LEARN_DATA)}")
-        out[k.strip()] = (v.strip().lower() in ("1", "true", "yes") if kind is bool
-                          else kind(v.strip()))
+        try:
+            out[k.strip()] = (v.strip().lower() in ("1", "true", "yes") if kind is bool
+                              else kind(v.strip()))
+        except ValueError:
+            kinds = {int: "an integer", float: "a number"}
+            raise collect.UserError(f"--set {item!r}: {k.strip()} needs {kinds.get(kind, kind)}")
     if "episodes" in out:
         out["episodes"] = int(out["episodes"])
     return out

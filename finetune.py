@@ -124,7 +124,8 @@ def finished(out: Path, record: dict) -> bool:
     diffs = [f"{k} {old.get(k)} there, {record[k]} here" for k in ("stage", "method", "tasks")
              if old.get(k) != record[k]]
     settings = old.get("settings", {})
-    diffs += [f"--{k.replace('_', '-')} {settings.get(k)} there, {v} here"
+    shown = lambda v: "default" if v is None else v
+    diffs += [f"--{k.replace('_', '-')} {shown(settings.get(k))} there, {shown(v)} here"
               for k, v in record["settings"].items() if settings.get(k) != v]
     if old.get("pretrained", {}).get("sha256") != record["pretrained"]["sha256"]:
         diffs.append(f"--pretrained: another base checkpoint there "
@@ -297,7 +298,8 @@ def stage_paths(args, stage: str) -> tuple[str, str, Path]:
                                 f"`python pretrain.py --preset {args.preset}` (it names the "
                                 f"collect.py commands for data/{args.preset} if the data is "
                                 "missing), or pass --pretrained")
-    out = pretrain.writable_folder(args.out or f"runs/{args.preset}/{stage}")
+    out = Path(args.out or f"runs/{args.preset}/{stage}")
+    collect.check_writable(out, [out])
     return pretrained, args.data or f"data/{args.preset}", out
 
 

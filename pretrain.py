@@ -699,7 +699,7 @@ def make_config(cls, args, preset: dict):
         value, low = getattr(cfg, f.name), f.metadata.get("low")
         if low is not None and value is not None and value < low:
             raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, "
-                                    f"not {value}")
+                                    f"got {value}")
     return cfg
 
 
@@ -707,20 +707,6 @@ def add_preset_flag(parser, presets: dict, what: str) -> None:
     parser.add_argument("--preset", choices=list(presets), default=DEFAULT_PRESET,
                         help=f"{what}; data/<preset> and runs/<preset>/... are the default paths "
                              "(default %(default)s)")
-
-
-def writable_folder(path) -> Path:
-    """`path`, once known to be a folder this process can make or write into; else one UserError.
-    Checked before any work, so a bad --out never costs a run; nothing is created here."""
-    path, probe = Path(path), Path(path)
-    while not probe.exists() and probe != probe.parent:  # the nearest part of the path that exists
-        probe = probe.parent
-    if not probe.is_dir():
-        raise collect.UserError(f"--out {path}: {probe} is a file, not a folder; pass a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise collect.UserError(f"--out {path}: {probe} is not writable; "
-                                "pass a folder you can write")
-    return path
 
 
 def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
@@ -750,7 +736,7 @@ def main(argv=None):
     rank = int(os.environ.get("RANK", 0))
     micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
     if rank == 0:
-        writable_folder(run.out)
+        collect.check_writable(Path(run.out), [Path(run.out)])
     datasets = load_datasets(tasks, run.data, args.preset)
     net = build_model(run, datasets, loop.seed)
     if rank == 0:

@@ -274,7 +274,7 @@ def test_bad_input_table(base, tmp_path):
           "--preset", "tiny"]
     cases = [
         (["--method", "l2n"], "valid methods: l2m, l2m-oracle"),
-        ([*ok, "--steps", 0], "--steps must be at least 1, not 0"),
+        ([*ok, "--steps", 0], "--steps must be at least 1, got 0"),
         ([*ok, "--batch-size", -1], "--batch-size must be at least 1"),
         ([*ok, "--eval-episodes", 0], "--eval-episodes must be at least 1"),
         ([*ok, "--pool-size", 0], "--pool-size must be at least 1"),

@@ -276,7 +276,7 @@ def test_bad_input_table(data, tmp_path):
     a_file.write_text("")
     ok = [*FAST, "--data", data]
     cases = [
-        ([*ok, "--steps", 0], "--steps must be at least 1, not 0"),
+        ([*ok, "--steps", 0], "--steps must be at least 1, got 0"),
         ([*ok, "--batch-size", -2], "--batch-size must be at least 1"),
         ([*ok, "--batch-size", 7, "--grad-accum", 2], "must be a multiple of the processes (1)"),
         ([*ok, "--ckpt-every", 0], "--ckpt-every must be at least 1"),
