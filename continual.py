@@ -325,8 +325,7 @@ def main(argv=None):
         raise collect.UserError("--identity-keys are L2M's (section 3.3): "
                                 "use them with --method l2m")
     pretrained, data, root = finetune.stage_paths(args, "continual")
-    changed = {k: v for k, v in dataclasses.asdict(cfg).items()
-               if v != dataclasses.asdict(ContinualConfig(**PRESETS[args.preset]))[k]}
+    changed = pretrain.changed_fields(cfg, PRESETS[args.preset])
     name = args.suite or "+".join(tasks)
     for m in methods:
         folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")

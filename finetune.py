@@ -107,10 +107,6 @@ def data_fingerprint(datasets: dict) -> dict:
             for t, d in datasets.items()}
 
 
-# what a run computes from (and its base)
-IDENTITY = ("stage", "method", "tasks", "settings", "data")
-
-
 def finished(out: Path, record: dict) -> bool:
     """Whether `out` holds the finished run of `record`. A run folder is reused only for the same
     stage, method, tasks, settings, datasets and base checkpoint (sha256); any other is refused in
@@ -280,7 +276,7 @@ def add_stage_flags(p, presets: dict, stage: str) -> None:
     p.add_argument("--pretrained", help="the pre-trained checkpoint (default: runs/<preset>/"
                    "pretrain/ckpt.pt; for small, if absent, the one that ships: "
                    f"{pretrain.SHIPPED['small'].name})")
-    pretrain.add_preset_flag(p, presets, "the settings of this stage (and the default paths)")
+    pretrain.add_preset_flag(p, presets, "this stage's settings")
     p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>)")
     p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
 
@@ -328,8 +324,7 @@ def main(argv=None):
         return
     tasks = collect.resolve_tasks(args.suite, args.tasks)
     pretrained, data, root = stage_paths(args, "finetune")
-    changed = {k: v for k, v in dataclasses.asdict(cfg).items()
-               if v != dataclasses.asdict(FinetuneConfig(**PRESETS[args.preset]))[k]}
+    changed = pretrain.changed_fields(cfg, PRESETS[args.preset])
     for m in methods:
         for group in ([tasks] if m in MULTI else [[t] for t in tasks]):
             name = group[0] if len(group) == 1 else args.suite or "+".join(group)

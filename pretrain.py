@@ -678,9 +678,10 @@ def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> No
         name = "--" + f.name.replace("_", "-")
         kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
         by_preset = ", ".join(f"{p} {v[f.name]}" for p, v in presets.items() if f.name in v)
-        help = (f"{f.metadata['help']} (default {f.default}"
-                + (f"; {by_preset})" if by_preset else ")"))
-        help = help.replace("%", "%%")
+        # a None default is explained by the help text itself ("default: ...")
+        shown = [] if f.default is None else [f"default {f.default}"]
+        shown += [by_preset] if by_preset else []
+        help = (f.metadata["help"] + (f" ({'; '.join(shown)})" if shown else "")).replace("%", "%%")
         if kind is bool:
             parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None,
                                 help=help)
@@ -701,6 +702,12 @@ def make_config(cls, args, preset: dict):
             raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, "
                                     f"got {value}")
     return cfg
+
+
+def changed_fields(cfg, preset: dict) -> dict:
+    """The settings of `cfg` that differ from its preset's (what flags changed: an ablation's label)."""
+    default = dataclasses.asdict(type(cfg)(**preset))
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if v != default[k]}
 
 
 def add_preset_flag(parser, presets: dict, what: str) -> None:
