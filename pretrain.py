@@ -705,7 +705,8 @@ def make_config(cls, args, preset: dict):
 
 
 def changed_fields(cfg, preset: dict) -> dict:
-    """The settings of `cfg` that differ from its preset's (what flags changed: an ablation's label)."""
+    """The settings of `cfg` that differ from its preset's: what the flags changed (an ablation's
+    label in analyze.py)."""
     default = dataclasses.asdict(type(cfg)(**preset))
     return {k: v for k, v in dataclasses.asdict(cfg).items() if v != default[k]}
 
