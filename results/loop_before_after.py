@@ -22,11 +22,14 @@ with tempfile.TemporaryDirectory() as tmp:
     shape = {"tiny": dict(n_layer=2, n_head=2, n_embd=64), "small-old": dict(n_layer=4, n_head=4, n_embd=256),
              "small-new": dict(n_layer=2, n_head=4, n_embd=128)}[size]
     M.SIZES["bench"] = shape
-    cfg = pretrain.TrainConfig(model_size="bench", steps=steps, batch_size=batch, lr=1e-4, warmup_steps=10, eval_episodes=0,
-                               log_every=steps // 3, ckpt_every=10**9, threads=threads, out=tmp + "/run", suite=None)
+    loop = dict(steps=steps, batch_size=batch, lr=1e-4, warmup_steps=10, eval_episodes=0,
+                log_every=steps // 3, ckpt_every=10**9, threads=threads)
     drop = float(sys.argv[6]) if len(sys.argv) > 6 else 0.2
     net = M.MDDT(M.config_for("bench", dropout=drop))
-    pretrain.train(net, ds, cfg)
+    if hasattr(pretrain, "PretrainConfig"):  # the loop of every stage: train(model, method, datasets, cfg, out)
+        pretrain.train(net, None, ds, pretrain.TrainConfig(**loop), tmp + "/run")
+    else:  # checkouts before the split of run and loop settings
+        pretrain.train(net, ds, pretrain.TrainConfig(**loop, model_size="bench", out=tmp + "/run", suite=None))
     last = [json.loads(l) for l in open(tmp + "/run/metrics.jsonl")][-1]
     print(json.dumps({"repo": repo, "size": size, "shape": shape, "batch": batch, "threads": threads, "dropout": drop,
                       "steps_per_s": last["steps_per_s"], "tokens_per_s": last["tokens_per_s"]}))
