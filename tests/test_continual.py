@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -294,9 +295,11 @@ def test_bad_input_table(base, tmp_path):
         ([*ok, "--out", a_file], "is a file, not a folder"),
         ([*ok, "--preset", "huge"], "argument --preset: invalid choice"),
     ]
-    for args, msg in cases:
+    def run(case):  # the rows start a process each: two at a time, one per core
+        args, msg = case
         out = [] if "--out" in args else ["--out", tmp_path / "runs"]
-        r = cli(*args, *out, timeout=120)
+        return args, msg, cli(*args, *out, timeout=120)
+    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "runs").exists()

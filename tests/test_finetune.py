@@ -4,6 +4,7 @@ import dataclasses
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -132,9 +133,11 @@ def test_bad_input_one_line(base, tmp_path):
         ([*ok, "--out", str(a_file)], "is a file, not a folder"),
         ([*ok, "--out", str(a_file / "sub")], "is a file, not a folder"),
     ]
-    for args, msg in cases:
+    def run(case):  # the rows start a process each: two at a time, one per core
+        args, msg = case
         out = [] if "--out" in args else ["--out", str(tmp_path / "runs")]
-        r = cli("finetune.py", *args, "--preset", "tiny", *out)
+        return args, msg, cli("finetune.py", *args, "--preset", "tiny", *out)
+    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not (tmp_path / "runs").exists()

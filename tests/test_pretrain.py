@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -291,9 +292,11 @@ def test_bad_input_table(data, tmp_path):
         ([*ok, "--out", a_file], "is a file, not a folder"),
         ([*ok, "--out", a_file / "run"], "is a file, not a folder"),
     ]
-    for args, msg in cases:
+    def run(case):  # the rows start a process each: two at a time, one per core
+        args, msg = case
         out = [] if "--out" in args else ["--out", tmp_path / "run"]
-        r = cli(*args, *out)
+        return args, msg, cli(*args, *out)
+    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
         assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "run").exists()
