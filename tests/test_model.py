@@ -131,17 +131,23 @@ def test_mod_hook_is_per_sample_lora():
     assert not torch.allclose(out[0], base[0])
 
 
-def test_tiny_model_overfits():
-    torch.manual_seed(0)
-    model = MDDT(config_for("tiny", dropout=0.0))
+def fit(model, steps):
+    """(first loss, last loss tensor) of `steps` Adam updates on one fixed batch."""
     b = batch(model.cfg, B=8)
     opt = model.configure_optimizer(weight_decay=0.0, lr=3e-3)
     first = model.loss(model(**b), b["actions"], b["act_mask"]).item()
-    for _ in range(150):
+    for _ in range(steps):
         loss = model.loss(model(**b), b["actions"], b["act_mask"])
         opt.zero_grad()
         loss.backward()
         opt.step()
+    return first, loss
+
+
+def test_tiny_model_overfits():
+    torch.manual_seed(0)
+    model = MDDT(config_for("tiny", dropout=0.0))
+    first, loss = fit(model, 150)
     assert first > 3.5 and loss.item() < first / 10, (first, loss.item())
 
 
@@ -183,14 +189,7 @@ def test_mse_head_has_one_action_token():
 def test_mse_head_learns():
     torch.manual_seed(0)
     model = MDDT(config_for("tiny", action_head="mse", dropout=0.0))
-    b = batch(model.cfg, B=8)
-    opt = model.configure_optimizer(weight_decay=0.0, lr=3e-3)
-    first = model.loss(model(**b), b["actions"], b["act_mask"]).item()
-    for _ in range(30):
-        loss = model.loss(model(**b), b["actions"], b["act_mask"])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    first, loss = fit(model, 30)
     assert loss.item() < first / 3, (first, loss.item())
 
 
