@@ -3,19 +3,21 @@
 # on all of CW10 and DMC6, seed 0, preset small, one CPU thread per process, from the shipped base
 # (results/small/model.pt). Runs go to results/small/runs/finetune/<method>/<task>/; their small JSON
 # outputs are committed as they finish, and a rerun skips every run whose results.json is there.
-#   bash results/small/study_finetune.sh [method ...]   # default: all eleven, one after another
+#   bash results/small/study_finetune.sh [suite] [method ...]   # default: cw10 then dmc6, all eleven
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
 out=results/small/runs/finetune
 base=(--pretrained results/small/model.pt)  # the shipped base, whatever runs/small/pretrain holds
+suites=(cw10 dmc6)
+case "${1:-}" in cw10|dmc6) suites=("$1"); shift ;; esac
 methods=("$@")
 [ ${#methods[@]} -gt 0 ] || methods=(ft lora adapters ia3 ft-last+head prompt-tuning prefix-tuning
                                       p-tuning-v2 ft-head ft-mt-pretrained ft-mt-scratch)
 for m in "${methods[@]}"; do
   case "$m" in
     ft-mt-*) python finetune.py --method "$m" --suite cw10+dmc6 --out "$out" "${base[@]}" ;;
-    *) for suite in cw10 dmc6; do
+    *) for suite in "${suites[@]}"; do
          python finetune.py --method "$m" --suite "$suite" --out "$out" "${base[@]}"
        done ;;
   esac
