@@ -123,8 +123,8 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 # as "changed", e.g. 'lora [lora_rank=4]'; 'pretrained' when its base model is not the one most
 # runs of its stage used (the cross-domain ablation, appendix 'Cross-domain FT').
 ABLATIONS = ("lora_rank", "lora_targets", "adapter_reduction", "prompt_length", "modulator",
-             "pool_size", "query_token", "query_layer", "query_history", "ewc_lambda",
-             "identity_keys", "pretrained")
+             "pool_size", "query_token", "query_layer", "query_history", "query_timestep",
+             "ewc_lambda", "identity_keys", "pretrained")
 MEASURE = {"metaworld": "success rate", "dmcontrol": "normalized score"}
 SHORT = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "reward"}
 AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # eval.json's
