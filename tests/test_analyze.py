@@ -75,7 +75,7 @@ FT_SETTINGS = dict(steps=100, batch_size=32, lr=None, lr_scale=1.0, eval_every=0
                    adapter_reduction=16, bf16=True, seed=0)
 CL_SETTINGS = dict(steps=60, batch_size=32, lr=None, lr_scale=1.0, eval_every=0, eval_episodes=1,
                    pool_size=None, lora_rank=8, query_token="state", query_layer="embedding",
-                   query_history=5, modulator="lora", ewc_lambda=1e4, fisher_batches=4,
+                   query_history=5, query_timestep=True, modulator="lora", ewc_lambda=1e4, fisher_batches=4,
                    identity_keys=0, identity_steps=20, bf16=True, seed=0)
 
 
@@ -170,8 +170,8 @@ def run_analyze(runs, out, *extra, resamples="200"):
 @pytest.fixture
 def runs(tmp_path):
     """Every stage's runs in folders of their own choosing: two seeds, a LoRA-rank ablation, a
-    multi-task baseline, continual runs with retention, an L2M query-layer ablation, an unfinished
-    run of each stage and one repeated run."""
+    multi-task baseline, continual runs with retention, L2M query-layer and -timestep ablations,
+    an unfinished run of each stage and one repeated run."""
     rng = np.random.default_rng(0)
     root = tmp_path / "runs"
     pretrain_run(root / "pretrain" / "tiny", {CW[0]: 0.4, DMC[0]: 0.7})
@@ -197,6 +197,8 @@ def runs(tmp_path):
                   query_layer="first")
     continual_run(root / "continual-s0" / "dmc6" / "l2m", "l2m", collect.SUITES["dmc6"],
                   rng.random((6, 6)), finished=False)  # killed after its first task
+    continual_run(root / "ablation" / "timestep", "l2m", cw10, rng.random((10, 10)),
+                  query_timestep=False)
     return root
 
 
@@ -230,6 +232,7 @@ def test_report_on_a_runs_folder(runs, tmp_path, capsys):
         f"ablation/rank16/{t}" for t in CW}
     continual = (out / "continual.md").read_text()
     assert "| cw10 | l2m | 10 | 2 |" in continual and "l2m [query_layer=first]" in continual
+    assert "l2m [query_timestep=False]" in continual
     l2m = next(r for r in tables["continual"] if r["method"] == "l2m")
     assert l2m["paper mean"] == "0.65" and l2m["paper mean forgetting"] == "0.07"
     assert float(l2m["pre-training MT before"]) == 0.6
