@@ -75,8 +75,8 @@ FT_SETTINGS = dict(steps=100, batch_size=32, lr=None, lr_scale=1.0, eval_every=0
                    adapter_reduction=16, bf16=True, seed=0)
 CL_SETTINGS = dict(steps=60, batch_size=32, lr=None, lr_scale=1.0, eval_every=0, eval_episodes=1,
                    pool_size=None, lora_rank=8, query_token="state", query_layer="embedding",
-                   query_history=5, query_timestep=True, modulator="lora", ewc_lambda=1e4, fisher_batches=4,
-                   identity_keys=0, identity_steps=20, bf16=True, seed=0)
+                   query_history=5, query_timestep=True, modulator="lora", ewc_lambda=1e4,
+                   fisher_batches=4, identity_keys=0, identity_steps=20, bf16=True, seed=0)
 
 
 def result(task, score, ret=500.0):
