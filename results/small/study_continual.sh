@@ -17,6 +17,12 @@ methods=("$@")
 [ ${#methods[@]} -gt 0 ] || methods=(l2m+identity ft ewc l2p-pt l2m l2m-oracle l2 l2p-pret l2p-pv2
                                       ft-head ft-last+head)
 for suite in "${suites[@]}"; do
+  # the base model's score on its pre-training tasks is one for every suite: continual.py checks the
+  # file's key (checkpoint, episodes, seed, bf16) and recomputes it if another made it
+  mkdir -p "$out/$suite"
+  for f in "$out"/*/pretrain_before.json; do
+    [ -f "$f" ] && [ ! -f "$out/$suite/pretrain_before.json" ] && cp "$f" "$out/$suite/"
+  done
   for m in "${methods[@]}"; do
     case "$m" in
       l2m+identity) python continual.py --method l2m --suite "$suite" --out "$out" "${base[@]}" \
