@@ -217,12 +217,13 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             return done
     torch.manual_seed(cfg.seed)  # the pool's keys and modulators: the same seed, the same run
     learner = prepare(method, net, cfg, tasks, identity)
-    out.mkdir(parents=True, exist_ok=True)
-    collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
-                                             "model": dataclasses.asdict(net.cfg)})
-    results = {"method": method, "tasks": tasks}
     device = "cuda" if torch.cuda.is_available() else "cpu"
     bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))
+    out.mkdir(parents=True, exist_ok=True)
+    # "bf16": what the run computes in (the flag asks; without AMX a CPU runs fp32)
+    collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain, "bf16": bf16,
+                                             "model": dataclasses.asdict(net.cfg)})
+    results = {"method": method, "tasks": tasks}
     # the base model on its own pre-training tasks, before any fine-tuning: the same for every
     # method, so it is scored once per checkpoint and setting, beside the methods' folders
     if eval_pretrain:
