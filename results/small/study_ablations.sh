@@ -21,9 +21,10 @@ declare -A flags=(
   [pool-size-10]="--pool-size 10"  [pool-size-60]="--pool-size 60"
 )
 names=("$@")
+# not query-layer-middle: the small base has 2 blocks, and its middle block (n_layer // 2) is the first
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
-  query-token-state+action query-layer-middle pool-size-10 pool-size-60
+  query-token-state+action pool-size-10 pool-size-60
   lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16)
 for n in "${names[@]}"; do
   case "$n" in
