@@ -815,7 +815,8 @@ def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes
                 for v in values:
                     scores = by_task(arms[v], "scores")
                     arm_rows.append({"stage": stage, "suite": suite, "method": method,
-                                     "field": field, "value": str(v), "tasks": len(scores),
+                                     "field": field, "value": "default" if v is None else str(v),
+                                     "tasks": len(scores),
                                      "seeds": seeds_text(scores),
                                      "score IQM [95% CI]": aggregate(scores, resamples),
                                      "score mean": pooled_mean(scores),
