@@ -987,12 +987,21 @@ def main(argv=None):
     report_continual(runs["continual"], out, args.resamples, written, notes)
     report_ablations(runs, out, args.resamples, written, notes)
     if args.tsne_checkpoint:
+        n = len(written)
         report_tsne(args, out, written, notes)
+        from_data += [w.name for w in written[n:]]
     else:
         notes.append("missing: t-SNE: pass --tsne-checkpoint runs/<preset>/pretrain/ckpt.pt "
                      "--data DATA to draw it")
+    # the record. What an earlier run made from datasets that this run lacks stays on record (its
+    # files stay too): a clone without the datasets can then remake every other table of `out`
     out.mkdir(parents=True, exist_ok=True)
-    record = {"args": vars(args), "written": [w.name for w in written], "from_data": from_data}
+    old = collect.read_json(out / "analyze.json") if (out / "analyze.json").exists() else {}
+    made = [w.name for w in written]
+    kept = [n for n in old.get("from_data", []) if n not in made and (out / n).exists()]
+    if kept:
+        notes.append(f"kept: made from datasets by an earlier run, not remade here: {', '.join(kept)}")
+    record = {"args": vars(args), "written": made, "from_data": from_data + kept}
     collect.write_json(out / "analyze.json", record)
     for note in notes:
         print(note)

@@ -314,7 +314,7 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
     of two domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and
     --compile; at 1 and 2 threads. Each is timed over its last steps (compiling excluded)."""
     import pretrain
-    bf16 = pretrain.bf16_available(torch.device("cpu"))
+    bf16 = collect.bf16_available(torch.device("cpu"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         datasets = synthetic_datasets(Path(tmp) / "data")
@@ -347,7 +347,7 @@ def used_dtype() -> str:
     """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16),
     else fp32."""
     import pretrain
-    return "bf16" if pretrain.bf16_available(torch.device("cpu")) else "fp32"
+    return "bf16" if collect.bf16_available(torch.device("cpu")) else "fp32"
 
 
 def bench_decode(size="small", n_envs=50):

@@ -354,6 +354,15 @@ class VecEnv:
         return self.obs.copy(), rewards, self.done.copy()
 
 
+def bf16_available(device: torch.device) -> bool:
+    """Whether bf16 is native here: a GPU that supports it, or a CPU with AMX or AVX512-BF16.
+    Elsewhere a CPU emulates bf16, several times slower than fp32, so every stage runs fp32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
+                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
 # --------------------------------------------------------------------------------------------------
 # Progress with an ETA (stderr, at most once a second)
 
@@ -1208,14 +1217,16 @@ def read_sac_state(state_file: Path, cfg: SACConfig, steps: int) -> dict:
 
 def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str = "",
                 preset: str = "small", eval_every: int = 10_000, eval_episodes: int = 10,
-                ckpt_every: int = 10_000, compile: bool = True) -> tuple[dict, dict]:
+                ckpt_every: int = 10_000, compile: bool = True,
+                bf16: bool = True) -> tuple[dict, dict]:
     """Train a SAC expert on `task` and return its whole replay buffer (`steps` None: the preset's
     budget). Every `ckpt_every` steps (at an episode boundary; 0: never) the run's state goes to
     OUT/<domain>/.<task>.partial/, so a killed run resumes there. `eval_every` 0: no evaluations."""
     spec = task_spec(task)
     p = SAC_PRESETS[preset][spec.domain]
     make_cfg = SACConfig.metaworld if spec.domain == "metaworld" else SACConfig.dmcontrol
-    cfg = make_cfg(hidden=p["hidden"], compile=compile)
+    cfg = make_cfg(hidden=p["hidden"], compile=compile,
+                   bf16=bf16 and bf16_available(torch.device("cpu")))
     steps = p["steps"] if steps is None else steps
     state_file = Path(out) / spec.domain / f".{spec.name}.partial" / "sac_state.pt"
     state = None
@@ -1417,6 +1428,10 @@ def make_parser() -> ArgumentParser:
                    help="sac: save the run's resume state every N steps (0: never)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="sac: torch.compile the update (~1 min once; about 2x faster after)")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
+                   help="sac: bf16 matmuls in the hidden layers where the CPU has them natively "
+                        "(AMX, AVX512-BF16; elsewhere fp32). They round otherwise than fp32, so "
+                        "the two collect other data from the same seed")
     p.add_argument("--noise-start", type=float, default=1.0,
                    help="scripted: random-action rate of the first episode")
     p.add_argument("--noise-end", type=float, default=0.0,
@@ -1470,7 +1485,7 @@ def main(argv=None):
         if args.policy == "sac":
             data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset,
                                      args.eval_every, args.eval_episodes, args.ckpt_every,
-                                     args.compile)
+                                     args.compile, args.bf16)
         else:
             prog = Progress(args.episodes * spec.max_steps, label)
             if args.policy == "random":

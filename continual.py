@@ -218,7 +218,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     torch.manual_seed(cfg.seed)  # the pool's keys and modulators: the same seed, the same run
     learner = prepare(method, net, cfg, tasks, identity)
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    bf16 = cfg.bf16 and pretrain.bf16_available(torch.device(device))
+    bf16 = cfg.bf16 and collect.bf16_available(torch.device(device))
     out.mkdir(parents=True, exist_ok=True)
     # "bf16": what the run computes in (the flag asks; without AMX a CPU runs fp32)
     collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain, "bf16": bf16,

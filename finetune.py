@@ -40,7 +40,9 @@ SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tu
 MULTI = ["ft-mt-scratch", "ft-mt-pretrained"]
 PROMPT_METHODS = {"prompt-tuning", "prefix-tuning", "p-tuning-v2"}
 # the multi-task baselines train 1M updates on the 16 tasks of CW10 + DMC6 (appendix 'Single-Task
-# Fine-Tuning'): 62.5K per task, 5/8 of a single-task run's 100K. Any --steps keeps that ratio.
+# Fine-Tuning'): 62.5K per task, 5/8 of a single-task run's 100K. Any --steps keeps that ratio, and
+# --eval-every too: such a run, 10 single-task runs long, evaluates as often as one (the paper does
+# not say; every 10K updates would be 100 evaluations of all 16 tasks)
 MT_STEPS_PER_TASK = 0.625
 
 
@@ -56,7 +58,8 @@ class FinetuneConfig:
                                   "appendix; times --lr-scale)", low=0.0)
     lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
                                 "small preset's few updates need a larger step)", low=0.0)
-    eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end)", low=0)
+    eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end; "
+                                   "multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     lora_rank: int = flag(8, "LoRA rank r (eq. 1)", low=1)
     lora_targets: str = flag("q,v,fc", "the layers LoRA modulates: q, k, v, proj, fc, mlp_proj "
@@ -246,10 +249,12 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
     # (it marks the run done)
     trainable, total = M.trainable_params(net)
     lr = cfg.lr or default_lr(method) * cfg.lr_scale
-    steps = round(cfg.steps * MT_STEPS_PER_TASK * len(tasks)) if method in MULTI else cfg.steps
+    scale = MT_STEPS_PER_TASK * len(tasks) if method in MULTI else 1  # multi-task: longer runs
+    train_cfg = dataclasses.replace(loop_config(cfg, lr, round(cfg.steps * scale)),
+                                    eval_every=round(cfg.eval_every * scale))
     print(f"finetune {method} on {','.join(tasks)}: {trainable:,} of {total:,} parameters train "
           f"({trainable / total:.2%}), lr {lr:g} -> {out}", file=sys.stderr)
-    ev = pretrain.train(net, peft, datasets, loop_config(cfg, lr, steps), out, record=record,
+    ev = pretrain.train(net, peft, datasets, train_cfg, out, record=record,
                         resume=(out / "ckpt.pt").exists())
     state = {"stage": "finetune", "method": method, "trainable": trainable_state(net),
              "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,

@@ -320,14 +320,6 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * min(1.0, progress)))
 
 
-def bf16_available(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    # without AMX or AVX512-BF16 a CPU emulates bf16 and is slower than fp32
-    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
-                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
-
-
 def distributed() -> tuple[int, int, torch.device]:
     """(rank, world size, device). Initialises torch.distributed only under torchrun with
     WORLD_SIZE > 1: nccl on GPUs (one per process, LOCAL_RANK), gloo on CPUs."""
@@ -431,7 +423,7 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     per_rank = micro_batch(cfg, world)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    bf16 = cfg.bf16 and bf16_available(device)
+    bf16 = cfg.bf16 and collect.bf16_available(device)
     model.to(device)
     raw = model  # the MDDT itself, for loss/act/state_dict; `model` may become its DDP wrapper
     optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))

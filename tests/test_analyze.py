@@ -411,7 +411,8 @@ def test_help_shows_every_flag_with_its_default():
 
 # ---- t-SNE on a tiny real model and real datasets ------------------------------------------------
 
-def test_tsne_writes_the_figure(tmp_path):
+def tsne_inputs(tmp_path):
+    """Random-action datasets of three tasks and a tiny untrained model's checkpoint."""
     data, tasks = tmp_path / "data", ["reach-v3", "hammer-v3", "point_mass-easy"]
     for task in tasks:
         arrays, info = collect.collect_random(task, 1, seed=0)
@@ -421,6 +422,11 @@ def test_tsne_writes_the_figure(tmp_path):
     ckpt = tmp_path / "ckpt.pt"  # the keys of pretrain.py's checkpoint that a reader needs
     torch.save({"model": net.state_dict(),
                 "config": {"model": dataclasses.asdict(net.cfg), "tasks": tasks}}, ckpt)
+    return data, tasks, net, ckpt
+
+
+def test_tsne_writes_the_figure(tmp_path):
+    data, tasks, net, ckpt = tsne_inputs(tmp_path)
     empty = tmp_path / "runs"
     empty.mkdir()
     out = tmp_path / "results"
@@ -436,6 +442,24 @@ def test_tsne_writes_the_figure(tmp_path):
     for bad in ("7", "first"):
         with pytest.raises(collect.UserError, match="tsne-layer"):
             analyze.main(args + ["--tsne-layer", bad])
+
+
+def test_what_came_from_datasets_stays_on_record_without_them(runs, tmp_path):
+    """A clone has the runs but not the datasets: analyze.py there keeps the earlier record of the
+    files made from datasets (the t-SNE here) while they are in --out, and drops one removed."""
+    data, _, _, ckpt = tsne_inputs(tmp_path)
+    out = tmp_path / "results"
+    plain = ["--runs", str(runs), "--out", str(out), "--resamples", "50"]
+    record = lambda: json.loads((out / "analyze.json").read_text())
+    analyze.main(plain + ["--tsne-checkpoint", str(ckpt), "--data", str(data),
+                          "--tsne-sequences", "32", "--tsne-tasks", "3"])
+    assert record()["from_data"] == ["tsne_embedding.png"]
+    analyze.main(plain)
+    assert record()["from_data"] == ["tsne_embedding.png"]
+    assert "tsne_embedding.png" not in record()["written"]
+    (out / "tsne_embedding.png").unlink()
+    analyze.main(plain)
+    assert record()["from_data"] == []
 
 
 # ---- END-TO-END: the real stages, then analyze.py ------------------------------------------------

@@ -245,7 +245,7 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
     # the folder says what the run computed in: the --bf16 flag asks, the hardware decides
     config = collect.read_json(done.parent / "config.json")
     assert config["bf16"] is (config["settings"]["bf16"]
-                              and pretrain.bf16_available(torch.device("cpu")))
+                              and collect.bf16_available(torch.device("cpu")))
     r = cli(*cli_args(base, tmp_path, "ft"), timeout=300)
     assert r.returncode == 0 and "complete" in r.stderr and done.stat().st_mtime_ns == stamp
     for extra, flag in ((["--steps", 41], "--steps 40 there, 41 here"),

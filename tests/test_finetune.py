@@ -185,16 +185,16 @@ def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
 @pytest.mark.parametrize("method", finetune.MULTI)
 def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     """One model on every task at once, for 5/8 of the single-task updates per task (the paper's 1M
-    updates on 16 tasks vs 100K per task); ft-mt-scratch starts from fresh weights, ft-mt-pretrained
-    from the checkpoint."""
+    updates on 16 tasks vs 100K per task), evaluated as often as a single-task run; ft-mt-scratch
+    starts from fresh weights, ft-mt-pretrained from the checkpoint."""
     data, ckpt = base
-    cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=0, eval_episodes=1, bf16=False)
+    cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=4, eval_episodes=1, bf16=False)
     ev = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
                       tmp_path)
     assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and ev["trainable_fraction"] == 1.0
-    steps = [json.loads(line)["step"]
-             for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert max(steps) == 10  # round(8 * 0.625 * 2)
+    lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert max(m["step"] for m in lines) == 10  # round(8 * 0.625 * 2)
+    assert [m["step"] for m in lines if "eval" in m] == [5, 10]  # 8 / 4 = 2 evaluations, as one task
     state = torch.load(tmp_path / "finetuned.pt", weights_only=True)
     assert (state["pretrained"]["sha256"] is None) == (method == "ft-mt-scratch")
     net = finetune.load_finetuned(tmp_path / "finetuned.pt")

@@ -304,6 +304,8 @@ def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
     assert first["observations"].shape == (1100, 3)
     assert list(first["episode_ends"]) == [1000, 1100]
     assert info["collector"] == "sac" and info["sac"]["hidden"] == 256 and info["updates"] == 1000
+    # bf16 (the default) only where the CPU has it natively: emulated it is slower than fp32
+    assert info["sac"]["bf16"] is S.bf16_available(torch.device("cpu"))
     assert [c["step"] for c in info["eval_curve"]] == [1000]
 
 
