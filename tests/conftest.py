@@ -8,3 +8,37 @@ if not os.environ.get("OMP_NUM_THREADS", "").isdigit():
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+import importlib  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+
+import collect  # noqa: E402
+
+
+@pytest.fixture
+def fails_in_one_line(capfd):
+    """check(script, args, msg, process=False): `python script args` ends with exit code 2 and one
+    line on stderr that holds msg. process=False runs the script's main(args) in this process as
+    the script does (collect.run_main; stderr read from fd 2, so C libraries' output counts too):
+    the bad-input tables run one row as a process and the rest here, since a process per row,
+    importing torch each time, cost a minute per table."""
+    def check(script, args, msg, process=False):
+        args = [str(a) for a in args]
+        if process:
+            r = subprocess.run([sys.executable, script, *args], capture_output=True, text=True,
+                               timeout=120, cwd=Path(__file__).parents[1])
+            code, err = r.returncode, r.stderr
+        else:
+            main = importlib.import_module(script.removesuffix(".py")).main
+            capfd.readouterr()
+            with pytest.raises(SystemExit) as stop:
+                collect.run_main(lambda: main(args))
+            code, err = stop.value.code, capfd.readouterr().err
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and msg in lines[0], (args, err[-500:])
+        assert lines[0].startswith("error: ") and "weights_only" not in err  # no unpickling advice
+    return check

@@ -248,7 +248,7 @@ def _sac_state(out, task, step, **cfg):
     return path
 
 
-def test_cli_bad_input_is_one_line(tmp_path):
+def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
     """Each bad input ends before any collection work as one line (exit code 2, no traceback) and
     leaves nothing behind: OUT is not even created."""
     path, _ = _write_random(tmp_path / "data")
@@ -298,12 +298,8 @@ def test_cli_bad_input_is_one_line(tmp_path):
         read_only = Path("/proc/1")
     if read_only.is_dir() and not os.access(read_only, os.W_OK):
         cases.append((["--tasks", "reach", "--out", str(read_only / "data")], "is not writable"))
-    for args, msg in cases:
-        r = run_cli(*args)
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 2 and len(lines) == 1 and msg in lines[0], (args, r.stderr)
-        assert lines[0].startswith("error: ") and "Traceback" not in r.stderr
-        assert "weights_only" not in r.stderr   # torch's advice to unpickle: never passed on
+    for i, (args, msg) in enumerate(cases):
+        fails_in_one_line("collect.py", args, msg, process=i == 0)
     assert not (tmp_path / "out").exists() and file.read_text() == "not a folder"
 
 

@@ -4,7 +4,6 @@ import json
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -270,7 +269,7 @@ def test_atomic_write_keeps_the_old_file_when_a_write_dies(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]  # no temporary file left behind
 
 
-def test_bad_input_table(base, tmp_path):
+def test_bad_input_table(base, tmp_path, fails_in_one_line):
     """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
     data, ckpt = base
     a_file = tmp_path / "a_file"
@@ -299,13 +298,9 @@ def test_bad_input_table(base, tmp_path):
         ([*ok, "--out", a_file], "is a file, not a folder"),
         ([*ok, "--preset", "huge"], "argument --preset: invalid choice"),
     ]
-    def run(case):  # the rows start a process each: two at a time, one per core
-        args, msg = case
+    for i, (args, msg) in enumerate(cases):
         out = [] if "--out" in args else ["--out", tmp_path / "runs"]
-        return args, msg, cli(*args, *out, timeout=120)
-    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
-        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+        fails_in_one_line("continual.py", [*args, *out], msg, process=i == 0)
     assert not (tmp_path / "runs").exists()
 
 

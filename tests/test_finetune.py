@@ -4,7 +4,6 @@ import dataclasses
 import json
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -90,7 +89,7 @@ def test_count_params_and_paper_fractions():
     assert row["trainable_params"] == 25 * 768 and r.returncode == 0
 
 
-def test_bad_input_one_line(base, tmp_path):
+def test_bad_input_one_line(base, tmp_path, fails_in_one_line):
     """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
     data, ckpt = base
     ok = ["--method", "lora", "--tasks", "hammer", "--pretrained", str(ckpt), "--data", str(data)]
@@ -133,13 +132,9 @@ def test_bad_input_one_line(base, tmp_path):
         ([*ok, "--out", str(a_file)], "is a file, not a folder"),
         ([*ok, "--out", str(a_file / "sub")], "is a file, not a folder"),
     ]
-    def run(case):  # the rows start a process each: two at a time, one per core
-        args, msg = case
+    for i, (args, msg) in enumerate(cases):
         out = [] if "--out" in args else ["--out", str(tmp_path / "runs")]
-        return args, msg, cli("finetune.py", *args, "--preset", "tiny", *out)
-    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
-        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+        fails_in_one_line("finetune.py", [*args, "--preset", "tiny", *out], msg, process=i == 0)
     assert not (tmp_path / "runs").exists()
 
 

@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -271,7 +270,7 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
             and all(torch.isfinite(v).all() for v in ckpt["model"].values()))
 
 
-def test_bad_input_table(data, tmp_path):
+def test_bad_input_table(data, tmp_path, fails_in_one_line):
     """Every bad input: exit code 2, one line on stderr, no traceback, nothing written."""
     a_file = tmp_path / "a_file"
     a_file.write_text("")
@@ -292,11 +291,7 @@ def test_bad_input_table(data, tmp_path):
         ([*ok, "--out", a_file], "is a file, not a folder"),
         ([*ok, "--out", a_file / "run"], "is a file, not a folder"),
     ]
-    def run(case):  # the rows start a process each: two at a time, one per core
-        args, msg = case
+    for i, (args, msg) in enumerate(cases):
         out = [] if "--out" in args else ["--out", tmp_path / "run"]
-        return args, msg, cli(*args, *out)
-    for args, msg, r in ThreadPoolExecutor(2).map(run, cases):
-        assert r.returncode == 2 and msg in r.stderr, (args, r.stderr[-500:])
-        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+        fails_in_one_line("pretrain.py", [*args, *out], msg, process=i == 0)
     assert not (tmp_path / "run").exists()
