@@ -346,7 +346,6 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
 def used_dtype() -> str:
     """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16),
     else fp32."""
-    import pretrain
     return "bf16" if collect.bf16_available(torch.device("cpu")) else "fp32"
 
 

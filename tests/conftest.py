@@ -1,22 +1,21 @@
 """One intra-op thread per test process: the models here are tiny, and two OpenMP threads on a
-2-core machine that is busy with anything else spin-wait and run the tests several times slower."""
+2-core machine that is busy with anything else spin-wait and run the tests several times slower.
+(pytest.ini runs one such process per core.)"""
+import importlib
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 if not os.environ.get("OMP_NUM_THREADS", "").isdigit():
     os.environ["OMP_NUM_THREADS"] = "1"  # inherited by the scripts the tests start
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
-torch.set_num_threads(1)
-
-import importlib  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import pytest  # noqa: E402
-
 import collect  # noqa: E402
+
+torch.set_num_threads(1)
 
 
 @pytest.fixture
