@@ -19,7 +19,6 @@ with the small preset's recipe and reports closed-loop success:
 Speed figures headline the dtype that training and evaluation use on this CPU (bf16 only where
 native).
 """
-import argparse
 import dataclasses
 import functools
 import json

@@ -21,7 +21,6 @@ run is reused only by the same command.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import sys
 import time

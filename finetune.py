@@ -19,7 +19,6 @@ command; one with other settings in the same folder is refused, naming the flag 
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
