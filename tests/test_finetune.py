@@ -1,5 +1,6 @@
 """finetune.py: what each method freezes and trains, its checkpoint, and its bad-input messages.
 Real (tiny) datasets from collect.py and a real (tiny) pre-training run; no mocks."""
+import argparse
 import dataclasses
 import json
 import subprocess
@@ -217,8 +218,8 @@ def test_shipped_weights_are_the_default_base(base, tmp_path, monkeypatch):
         tol = 0 if k in ("state_mean", "state_std") else 1e-2 * float(a[k].abs().max()) + 1e-6
         torch.testing.assert_close(b[k], a[k], rtol=0, atol=tol)
     monkeypatch.setitem(pretrain.SHIPPED, "small", shipped)
-    args = finetune.argparse.Namespace(pretrained=None, preset="small", data=None,
-                                       out=str(tmp_path / "runs"))
+    args = argparse.Namespace(pretrained=None, preset="small", data=None,
+                              out=str(tmp_path / "runs"))
     monkeypatch.chdir(tmp_path)  # no runs/small/pretrain/ckpt.pt here
     assert finetune.stage_paths(args, "finetune")[0] == str(shipped)
     args.preset = "tiny"  # nothing ships for tiny: the one-line message that names the command
