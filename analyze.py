@@ -124,7 +124,7 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 # runs of its stage used (the cross-domain ablation, appendix 'Cross-domain FT').
 ABLATIONS = ("lora_rank", "lora_targets", "adapter_reduction", "prompt_length", "modulator",
              "pool_size", "query_token", "query_layer", "query_history", "query_timestep",
-             "ewc_lambda", "identity_keys", "pretrained")
+             "ewc_lambda", "identity_keys", "pretrained", "data")
 MEASURE = {"metaworld": "success rate", "dmcontrol": "normalized score"}
 SHORT = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "reward"}
 AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # eval.json's
@@ -341,14 +341,20 @@ def base_name(base: dict) -> str:
     return base["sha256"][:12] if base["sha256"] else "none"
 
 
-def label_of(cfg: dict, usual_base: str | None) -> dict:
-    """A run's label, its changed ablation fields and its value of every ABLATIONS field."""
+def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
+    """A run's label on `tasks`, its changed ablation fields and its value of every ABLATIONS field.
+    usual: the base ("pretrained") and each task's dataset ("data") that most runs of its stage
+    used; a run that started from another, or trained on other data, is labelled so."""
     settings = {k: cfg["settings"].get(k) for k in ABLATIONS}
     settings["pretrained"] = base_name(cfg["pretrained"])
     changed = [k for k in ABLATIONS if k in cfg["changed"]]
     sha = cfg["pretrained"]["sha256"]
-    if sha and sha != usual_base:  # no base at all (ft-mt-scratch) is its method, not an ablation
+    if sha and sha != usual["pretrained"]:  # no base (ft-mt-scratch) is its method, not an ablation
         changed.append("pretrained")
+    data = cfg.get("data", {})
+    if any(data.get(t) != usual["data"].get(t) for t in tasks):  # e.g. collected in fp32, not bf16
+        settings["data"] = "other"
+        changed.append("data")
     label = ", ".join(f"{k}={settings[k]}" for k in changed)
     label = f"{cfg['method']} [{label}]" if changed else cfg["method"]
     return dict(method=cfg["method"], label=label, changed=tuple(changed), settings=settings,
@@ -363,16 +369,18 @@ def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
                        metrics=read_metrics(run / "metrics.jsonl"))
 
 
-def read_finetune(run: Path, res: dict, labels: dict, name: str) -> list[TaskRun]:
+def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[TaskRun]:
     metrics = read_metrics(run / "metrics.jsonl")
-    return [TaskRun(**labels, suite=suite_of(t), task=t, score=nan(collect.task_score(r)),
+    return [TaskRun(**label_of(cfg, usual, [t]), suite=suite_of(t), task=t,
+                    score=nan(collect.task_score(r)),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
                     curve=curve(metrics, t), path=name)
             for t, r in res["tasks"].items()]
 
 
-def read_continual(run: Path, res: dict, labels: dict, name: str) -> list[SequenceRun]:
+def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
     tasks = res["tasks"]
+    labels = label_of(cfg, usual, tasks)
     done = [run / f"{i + 1:02d}-{t}" / "done.json" for i, t in enumerate(tasks)]
     ret_forgetting = None
     if all(p.exists() for p in done):  # the matrix again in returns: what success rates of 0 hide
@@ -412,16 +420,21 @@ def find_runs(root: Path, notes: list) -> dict:
     for run, cfg, name in found["pretrain"]:
         with reading(run):
             runs["pretrain"].append(read_pretrain(run, cfg, name))
+    hashes = defaultdict(Counter)  # task -> its datasets' hashes over every run of either stage
+    for _, cfg, _ in found["finetune"] + found["continual"]:
+        for t, h in cfg.get("data", {}).items():
+            hashes[t][h] += 1
+    data = {t: c.most_common(1)[0][0] for t, c in hashes.items()}
     for stage, kind, read in (("finetune", "single", read_finetune),
                               ("continual", "continual", read_continual)):
         bases = Counter(cfg.get("pretrained", {}).get("sha256") for _, cfg, _ in found[stage])
         bases.pop(None, None)
-        usual = bases.most_common(1)[0][0] if bases else None  # the base most runs started from
+        usual = dict(pretrained=bases.most_common(1)[0][0] if bases else None, data=data)
         for run, cfg, name in found[stage]:
             with reading(run):
                 if (run / "results.json").exists():
                     res = collect.read_json(run / "results.json")
-                    runs[kind] += read(run, res, label_of(cfg, usual), name)
+                    runs[kind] += read(run, cfg, res, usual, name)
                 elif stage == "finetune":
                     tasks = ", ".join(cfg["tasks"])
                     notes.append(f"incomplete: {run}: {cfg['method']} on {tasks}, no results.json "

@@ -112,12 +112,13 @@ def pretrain_run(run: Path, scores: dict, seed=0) -> None:
 
 
 def finetune_run(run: Path, method: str, scores: dict, seed=0, base=BASE, finished=True,
-                 **changed) -> None:
-    """A finetune.py run folder: config.json, metrics.jsonl and (finished) results.json."""
+                 data=None, **changed) -> None:
+    """A finetune.py run folder: config.json, metrics.jsonl and (finished) results.json. data:
+    task -> its dataset's hash, where not the usual "h0"."""
     run.mkdir(parents=True)
     cfg = {"stage": "finetune", "method": method, "tasks": list(scores),
            "settings": {**FT_SETTINGS, "seed": seed, **changed}, "changed": changed,
-           "pretrained": base, "model": {}}
+           "pretrained": base, "data": {t: "h0" for t in scores} | (data or {}), "model": {}}
     (run / "config.json").write_text(json.dumps(cfg))
     ev = evaluation(scores)
     write_metrics(run, {50: evaluation({t: s / 2 for t, s in scores.items()}), 100: ev})
@@ -135,7 +136,8 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
     run.mkdir(parents=True)
     cfg = {"stage": "continual", "method": method, "tasks": tasks,
            "settings": {**CL_SETTINGS, "seed": seed, **changed}, "changed": changed,
-           "pretrained": BASE, "eval_pretrain": retention, "model": {}}
+           "pretrained": BASE, "data": {t: "h0" for t in tasks}, "eval_pretrain": retention,
+           "model": {}}
     (run / "config.json").write_text(json.dumps(cfg))
     matrix = np.asarray(matrix, float)
     returns = 1000 * matrix if returns is None else np.asarray(returns, float)
@@ -335,9 +337,10 @@ def test_reward_forgetting_from_each_tasks_done_file(tmp_path):
 
 
 def test_ablation_labels_come_from_changed_fields_and_the_base(tmp_path):
-    """A run is labelled by its config.json "changed" ablation fields, and by its base model when
-    that is not the one most runs of its stage used; settings outside ABLATIONS (steps) and no base
-    at all (ft-mt-scratch) label nothing."""
+    """A run is labelled by its config.json "changed" ablation fields, by its base model when
+    that is not the one most runs of its stage used, and on each task whose dataset is not the one
+    most runs of that task used; settings outside ABLATIONS (steps) and no base at all
+    (ft-mt-scratch) label nothing."""
     root = tmp_path / "runs"
     other = {"path": "runs/tiny/pretrain-mt40/ckpt.pt", "sha256": "b" * 64}
     for i, task in enumerate(CW):
@@ -345,14 +348,17 @@ def test_ablation_labels_come_from_changed_fields_and_the_base(tmp_path):
         finetune_run(root / "b" / task, "lora", {task: 0.5}, base=other)
         finetune_run(root / "c" / task, "lora", {task: 0.5}, lora_rank=4, lora_targets="q,v")
     finetune_run(root / "d", "ft-mt-scratch", {t: 0.5 for t in CW},
-                 base={"path": None, "sha256": None})
+                 base={"path": None, "sha256": None}, data={CW[0]: "h1"})
     tables = run_analyze(root, tmp_path / "out", resamples="50")
     assert [r["method"] for r in tables["single_task"]] == [
         "lora", "lora [lora_rank=4, lora_targets=q,v]", "lora [pretrained=pretrain-mt40]",
-        "ft-mt-scratch"]
+        "ft-mt-scratch", "ft-mt-scratch [data=other]"]
+    labels = {(r["method"], r["task"]) for r in tables["single_task_per_task"]}
+    assert {t for m, t in labels if m == "ft-mt-scratch [data=other]"} == {CW[0]}
     rows = tables["ablations"]  # one factor at a time: the two-field run is in no ablation
-    assert {(r["field"], r["value"]) for r in rows} == {("pretrained", "pretrain"),
-                                                        ("pretrained", "pretrain-mt40")}
+    assert {(r["field"], r["value"]) for r in rows} == {
+        ("pretrained", "pretrain"), ("pretrained", "pretrain-mt40"),
+        ("data", "default"), ("data", "other")}  # ft-mt-scratch: CW[0] on other data
 
 
 # ---- the committed tables are exactly what analyze.py makes from the committed runs ------------
