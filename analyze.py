@@ -808,7 +808,8 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
 
 def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes: list) -> None:
     """One plot per (stage, suite, method, field) whose runs differ in that field alone (one factor
-    at a time)."""
+    at a time), its arms compared on the tasks that every arm has (a study part-way through has run
+    some tasks of an arm)."""
     rows = []
     for stage in ("single", "continual"):
         by_method = defaultdict(list)
@@ -824,9 +825,17 @@ def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes
                     continue
                 values = sorted(arms, key=lambda v: (v is None, isinstance(v, str),
                                                      str(v) if isinstance(v, str) else v or 0))
+                arm_scores = {v: by_task(arms[v], "scores") for v in values}
+                common = set.intersection(*map(set, arm_scores.values()))
+                left = sorted(set().union(*arm_scores.values()) - common)
+                if left:
+                    notes.append(f"ablation {stage} {suite} {method} {field}: {len(common)} tasks "
+                                 f"every arm has, compared on those; left out: {', '.join(left)}")
+                if not common:
+                    continue
                 arm_rows = []
                 for v in values:
-                    scores = by_task(arms[v], "scores")
+                    scores = {t: x for t, x in arm_scores[v].items() if t in common}
                     arm_rows.append({"stage": stage, "suite": suite, "method": method,
                                      "field": field, "value": "default" if v is None else str(v),
                                      "tasks": len(scores),

@@ -284,6 +284,28 @@ def test_table_numbers_by_hand(tmp_path):
     assert l2m["paper mean"] == "0.65"
 
 
+def test_ablation_arms_are_compared_on_the_tasks_every_arm_has(tmp_path, capsys):
+    """An arm run on some tasks only (a study part-way through): each arm's row is over the tasks
+    both have, here CW[0] and CW[1], and a note names what was left out. ft-mt-scratch on other
+    data for CW[0] only shares no task with its default arm: no rows."""
+    root = tmp_path / "runs"
+    for task, score in zip(CW, (0.2, 0.4, 1.0)):
+        finetune_run(root / "lora" / task, "lora", {task: score})
+    for task, score in zip(CW[:2], (0.6, 0.8)):
+        finetune_run(root / "rank1" / task, "lora", {task: score}, lora_rank=1)
+    finetune_run(root / "mt", "ft-mt-scratch", {t: 0.5 for t in CW},
+                 base={"path": None, "sha256": None}, data={CW[0]: "h1"})
+    tables = run_analyze(root, tmp_path / "out", resamples="50")
+    rows = {r["value"]: r for r in tables["ablations"]}
+    assert sorted(rows) == ["1", "8"]
+    assert rows["8"]["tasks"] == rows["1"]["tasks"] == "2"
+    assert float(rows["8"]["score mean"]) == pytest.approx(0.3)  # (0.2 + 0.4) / 2, not 1.6 / 3
+    assert float(rows["1"]["score mean"]) == pytest.approx(0.7)
+    printed = capsys.readouterr().out
+    assert f"ablation single cw10 lora lora_rank: 2 tasks every arm has, compared on those; " \
+           f"left out: {CW[2]}" in printed
+
+
 def test_partial_corrupt_and_empty_folders(tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -356,9 +378,8 @@ def test_ablation_labels_come_from_changed_fields_and_the_base(tmp_path):
     labels = {(r["method"], r["task"]) for r in tables["single_task_per_task"]}
     assert {t for m, t in labels if m == "ft-mt-scratch [data=other]"} == {CW[0]}
     rows = tables["ablations"]  # one factor at a time: the two-field run is in no ablation
-    assert {(r["field"], r["value"]) for r in rows} == {
-        ("pretrained", "pretrain"), ("pretrained", "pretrain-mt40"),
-        ("data", "default"), ("data", "other")}  # ft-mt-scratch: CW[0] on other data
+    assert {(r["field"], r["value"]) for r in rows} == {("pretrained", "pretrain"),
+                                                        ("pretrained", "pretrain-mt40")}
 
 
 # ---- the committed tables are exactly what analyze.py makes from the committed runs ------------
