@@ -121,7 +121,8 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 # matrices should be modulated using LoRA?', 'Query Representation Ablations', 'Alternative
 # Modulators', 'EWC Hyper-Parameter Search'). A run is labelled with those its config.json lists
 # as "changed", e.g. 'lora [lora_rank=4]'; 'pretrained' when its base model is not the one most
-# runs of its stage used (the cross-domain ablation, appendix 'Cross-domain FT').
+# runs of its stage used (the cross-domain ablation, appendix 'Cross-domain FT'); 'data' on a task
+# whose dataset is not the one most runs of that task trained on.
 ABLATIONS = ("lora_rank", "lora_targets", "adapter_reduction", "prompt_length", "modulator",
              "pool_size", "query_token", "query_layer", "query_history", "query_timestep",
              "ewc_lambda", "identity_keys", "pretrained", "data")
@@ -343,8 +344,8 @@ def base_name(base: dict) -> str:
 
 def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
     """A run's label on `tasks`, its changed ablation fields and its value of every ABLATIONS field.
-    usual: the base ("pretrained") and each task's dataset ("data") that most runs of its stage
-    used; a run that started from another, or trained on other data, is labelled so."""
+    usual: the base most runs of its stage started from ("pretrained") and each task's dataset
+    most runs of either stage trained on ("data"); a run on another is labelled so."""
     settings = {k: cfg["settings"].get(k) for k in ABLATIONS}
     settings["pretrained"] = base_name(cfg["pretrained"])
     changed = [k for k in ABLATIONS if k in cfg["changed"]]
@@ -678,7 +679,8 @@ def report_single(recs: list, out: Path, resamples: int, written: list, notes: l
         n_tasks = len(collect.SUITES[suite])
         partial = [f"{m} {len(ts)}/{n_tasks}" for m, ts in tasks.items() if 0 < len(ts) < n_tasks]
         if absent:
-            notes.append(f"missing: single-task {suite}: no runs of {', '.join(absent)}")
+            notes.append(f"missing: single-task {suite}: no runs of {', '.join(absent)} "
+                         "with the defaults on the usual data")
         if partial:
             notes.append(f"missing: single-task {suite}: only some tasks for {', '.join(partial)}")
     suites = sorted({g.suite for g in groups}, key=lambda s: (s not in PAPER_SUITES, s))
@@ -766,7 +768,8 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
         have = {r.method for r in recs if r.suite == suite and not r.changed}
         absent = [m for m in PAPER_CONTINUAL[suite] if m not in have]
         if absent:
-            notes.append(f"missing: continual {suite}: no runs of {', '.join(absent)}")
+            notes.append(f"missing: continual {suite}: no runs of {', '.join(absent)} "
+                         "with the defaults on the usual data")
     for suite in sorted({g.suite for g in groups}):
         shown = [g for g in groups if g.suite == suite and g.default and g.score is not None]
         if not shown:
