@@ -809,37 +809,47 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
     save(fig, out, "pretrain_retention", written)
 
 
+def one_factor_arms(rs: list):
+    """(field, rest, arms) for each ABLATIONS field: arms maps each value of `field` to the runs
+    that change it alone (one factor at a time); rest is () on the usual data, ("data",) for the
+    runs on other data, which are compared among themselves. Fields with one arm are left out."""
+    for field in ABLATIONS:
+        groups = defaultdict(lambda: defaultdict(list))
+        for r in rs:
+            rest = tuple(c for c in r.changed if c != field)
+            if rest in ((), ("data",)):
+                groups[rest][r.settings[field]].append(r)
+        for rest, arms in sorted(groups.items()):
+            if len(arms) > 1:  # not the defaults alone, nor a field never changed
+                yield field, rest, arms
+
+
 def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes: list) -> None:
-    """One plot per (stage, suite, method, field) whose runs differ in that field alone (one factor
-    at a time), its arms compared on the tasks that every arm has (a study part-way through has run
-    some tasks of an arm)."""
+    """One plot per (stage, suite, method, field) whose runs differ in that field alone, its arms
+    compared on the tasks that every arm has (a study part-way through has run some tasks of an
+    arm); runs on other data apart, e.g. 'lora [data=other]' rank 1 against rank 8 on that data."""
     rows = []
     for stage in ("single", "continual"):
         by_method = defaultdict(list)
         for r in runs[stage]:
             by_method[r.suite, r.method].append(r)
         for (suite, method), rs in sorted(by_method.items()):
-            for field in ABLATIONS:
-                arms = defaultdict(list)
-                for r in rs:
-                    if r.changed in ((), (field,)):
-                        arms[r.settings[field]].append(r)
-                if len(arms) < 2:  # the defaults alone, or this field never changed
-                    continue
+            for field, rest, arms in one_factor_arms(rs):
+                name = f"{method} [data=other]" if rest else method
                 values = sorted(arms, key=lambda v: (v is None, isinstance(v, str),
                                                      str(v) if isinstance(v, str) else v or 0))
                 arm_scores = {v: by_task(arms[v], "scores") for v in values}
                 common = set.intersection(*map(set, arm_scores.values()))
                 left = sorted(set().union(*arm_scores.values()) - common)
                 if left:
-                    notes.append(f"ablation {stage} {suite} {method} {field}: {len(common)} tasks "
+                    notes.append(f"ablation {stage} {suite} {name} {field}: {len(common)} tasks "
                                  f"every arm has, compared on those; left out: {', '.join(left)}")
                 if not common:
                     continue
                 arm_rows = []
                 for v in values:
                     scores = {t: x for t, x in arm_scores[v].items() if t in common}
-                    arm_rows.append({"stage": stage, "suite": suite, "method": method,
+                    arm_rows.append({"stage": stage, "suite": suite, "method": name,
                                      "field": field, "value": "default" if v is None else str(v),
                                      "tasks": len(scores),
                                      "seeds": seeds_text(scores),
@@ -853,8 +863,9 @@ def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes
                 bars(ax, [f"{field}={a['value']}" for a in shown],
                      [a["score IQM [95% CI]"] for a in shown], [a["score mean"] for a in shown],
                      None, "score")
-                ax.set_title(f"{method} on {suite.upper()} ({stage}): {field}")
-                save(fig, out, f"ablation_{stage}_{suite}_{method}_{field}", written)
+                ax.set_title(f"{name} on {suite.upper()} ({stage}): {field}")
+                tag = "_data-other" if rest else ""
+                save(fig, out, f"ablation_{stage}_{suite}_{method}_{field}{tag}", written)
     if rows:
         write_table(out, "ablations", rows, "Ablations: runs that differ from the defaults in one "
                     "field. " + ci_note(resamples), written)

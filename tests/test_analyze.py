@@ -306,6 +306,27 @@ def test_ablation_arms_are_compared_on_the_tasks_every_arm_has(tmp_path, capsys)
            f"left out: {CW[2]}" in printed
 
 
+def test_ablation_arms_on_other_data_are_compared_among_themselves(tmp_path):
+    """LoRA rank 8 and rank 1 on other data for CW[0] (a rerun on data collected in fp32) make
+    their own rank ablation, 'lora [data=other]'; the usual-data rank 8 and its other-data rerun
+    make the 'data' one; rank 1 on other data is in neither of the usual-data arms."""
+    root = tmp_path / "runs"
+    for task, score in zip(CW, (0.2, 0.4, 1.0)):
+        finetune_run(root / "lora" / task, "lora", {task: score})
+    for method in ("ft", "ia3"):  # the usual data stays the most used one
+        finetune_run(root / method, method, {CW[0]: 0.5})
+    other = {CW[0]: "h1"}
+    finetune_run(root / "rerun" / CW[0], "lora", {CW[0]: 0.6}, data=other)
+    finetune_run(root / "rank1" / CW[0], "lora", {CW[0]: 0.1}, data=other, lora_rank=1)
+    tables = run_analyze(root, tmp_path / "out", resamples="50")
+    rows = {(r["method"], r["field"], r["value"]): float(r["score mean"])
+            for r in tables["ablations"]}
+    assert rows == {("lora [data=other]", "lora_rank", "1"): 0.1,
+                    ("lora [data=other]", "lora_rank", "8"): 0.6,
+                    ("lora", "data", "other"): 0.6, ("lora", "data", "default"): 0.2}
+    assert (tmp_path / "out" / "ablation_single_cw10_lora_lora_rank_data-other.png").exists()
+
+
 def test_partial_corrupt_and_empty_folders(tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
