@@ -4,10 +4,12 @@
 # (results/small/model.pt). Runs go to results/small/runs/finetune/<method>/<task>/; their small JSON
 # outputs are committed as they finish, and a rerun skips every run whose results.json is there.
 #   bash results/small/study_finetune.sh [suite] [method ...]   # default: cw10 then dmc6, all eleven
+# STUDY_OUT=<folder> puts the runs elsewhere: a rerun on other data (e.g. DMC6 collected in fp32 on
+# a CPU without AMX, results/small/runs/finetune-fp32-data) beside the committed runs.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_NUM_THREADS=1
-out=results/small/runs/finetune
+out=${STUDY_OUT:-results/small/runs/finetune}
 base=(--pretrained results/small/model.pt)  # the shipped base, whatever runs/small/pretrain holds
 suites=(cw10 dmc6)
 case "${1:-}" in cw10|dmc6) suites=("$1"); shift ;; esac
