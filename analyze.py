@@ -323,7 +323,7 @@ def read_metrics(path: Path) -> list[dict]:
 def curve(metrics: list, task: str) -> list:
     """(update, score) of every evaluation of `task` in metrics.jsonl."""
     evals = [r for r in metrics if task in r.get("tasks", {})]
-    return [(r["step"], nan(collect.task_score(r["tasks"][task]))) for r in evals]
+    return [(r["step"], nan(collect.task_score(task, r["tasks"][task]))) for r in evals]
 
 
 def suite_of(task: str) -> str:
@@ -373,7 +373,7 @@ def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
 def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[TaskRun]:
     metrics = read_metrics(run / "metrics.jsonl")
     return [TaskRun(**label_of(cfg, usual, [t]), suite=suite_of(t), task=t,
-                    score=nan(collect.task_score(r)),
+                    score=nan(collect.task_score(t, r)),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
                     curve=curve(metrics, t), path=name)
             for t, r in res["tasks"].items()]
@@ -382,15 +382,16 @@ def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> li
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
     tasks = res["tasks"]
     labels = label_of(cfg, usual, tasks)
-    done = [run / f"{i + 1:02d}-{t}" / "done.json" for i, t in enumerate(tasks)]
-    ret_forgetting = None
-    if all(p.exists() for p in done):  # the matrix again in returns: what success rates of 0 hide
-        returns = np.array([[d["eval"]["tasks"][t]["return"] for t in tasks]
-                            for d in map(collect.read_json, done)])
-        ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
+    # the performance matrix from each task's evaluation, in the paper's metrics (row i: after
+    # training on task i), and the same in returns: what success rates of 0 hide
+    evals = [collect.read_json(run / f"{i + 1:02d}-{t}" / "done.json")["eval"]["tasks"]
+             for i, t in enumerate(tasks)]
+    matrix = np.array([[collect.task_score(t, ev[t]) for t in tasks] for ev in evals])
+    returns = np.array([[ev[t]["return"] for t in tasks] for ev in evals])
+    ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
-                        scores=dict(zip(tasks, map(nan, res["matrix"][-1]))),
-                        forgetting={t: nan(res["forgetting"][t]) for t in tasks},
+                        scores=dict(zip(tasks, map(nan, matrix[-1]))),
+                        forgetting=dict(zip(tasks, map(nan, np.diag(matrix) - matrix[-1]))),
                         ret=res.get("mean_return"), ret_forgetting=ret_forgetting,
                         fraction=res.get("trainable_fraction"), before=res.get("pretrain_before"),
                         after=res.get("pretrain_after"), path=name)]
@@ -613,7 +614,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row = {"run": run.name, "model": run.model_size, "seed": run.seed}
         for domain, key, suite in (("metaworld", "metaworld_success_rate", "MT40"),
                                    ("dmcontrol", "dmcontrol_normalized_score", "DMC10")):
-            scores = {t: [nan(collect.task_score(r))] for t, r in run.tasks.items()
+            scores = {t: [nan(collect.task_score(t, r))] for t, r in run.tasks.items()
                       if collect.domain_of(t) == domain}
             row[f"{SHORT[domain]} tasks"] = len(scores)
             row[f"{MEASURE[domain]} IQM [95% CI]"] = aggregate(scores, resamples)
@@ -624,7 +625,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row["step"] = run.step
         rows.append(row)
         task_rows += [{"run": run.name, "task": t, "domain": collect.domain_of(t),
-                       "score": nan(collect.task_score(r)),
+                       "score": nan(collect.task_score(t, r)),
                        "success at any step": nan(r.get("success_rate_any")), "return": r["return"]}
                       for t, r in run.tasks.items()]
     write_table(out, "pretrain", rows, "Pre-training: the MDDT on its own tasks (section 3.1). "

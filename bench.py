@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 import collect
+import sac
 
 
 def timed(fn, min_time=1.0):
@@ -126,9 +127,9 @@ def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool
                       bf16: bool = True, threads: int = 1, obs_dim: int = 39, act_dim: int = 4,
                       warmup: int = 10) -> float:
     """SAC updates per second on random data (Meta-World sizes); compile and warm-up not timed."""
-    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16,
+    cfg = sac.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16,
                             threads=threads)
-    agent = collect.SAC(obs_dim, act_dim, cfg, seed=0)
+    agent = sac.SAC(obs_dim, act_dim, cfg, seed=0)
     batches = sac_batches(batch, obs_dim, act_dim)
     for i in range(warmup):
         out = agent.update(*batches[i % 4])
@@ -159,7 +160,7 @@ def bench_sac():
 
 
 class FunctionalAdam:
-    """collect.Adam's interface on torch.optim.adam.adam, the function torch.optim.Adam.step runs
+    """sac.Adam's interface on torch.optim.adam.adam, the function torch.optim.Adam.step runs
     (foreach ops; capturable: its step counts stay tensors, which is what lets inductor trace it).
     Called directly, it stays inside the update's single graph: Adam.step itself cannot."""
 
@@ -177,7 +178,7 @@ class FunctionalAdam:
 
 
 class OptimAdam:
-    """collect.Adam's interface on torch.optim.Adam itself. Its step() always breaks the compiled
+    """sac.Adam's interface on torch.optim.Adam itself. Its step() always breaks the compiled
     graph (a torch._dynamo.graph_break() in its no_grad wrapper), and fused=True's kernel is never
     traced (torch.compiler.disable), so the update compiles as several graphs around it."""
 
@@ -190,7 +191,7 @@ class OptimAdam:
         self.opt.step()
 
 
-SAC_ADAMS = {  # name -> (make an optimizer from (params, lr), or None: collect.Adam; one graph?)
+SAC_ADAMS = {  # name -> (make an optimizer from (params, lr), or None: sac.Adam; one graph?)
     "ours": (None, True),
     "torch_foreach": (FunctionalAdam, True),
     # (capturable: dynamo cannot trace the foreach step with its step counts as Python floats)
@@ -199,11 +200,11 @@ SAC_ADAMS = {  # name -> (make an optimizer from (params, lr), or None: collect.
 }
 
 
-def sac_adam_agent(hidden: int, adam: str, batch: int = 256) -> collect.SAC:
+def sac_adam_agent(hidden: int, adam: str, batch: int = 256) -> sac.SAC:
     """collect.py's default update (compiled, bf16 hidden layers, one thread) with this Adam."""
     make, fullgraph = SAC_ADAMS[adam]
-    cfg = collect.SACConfig(hidden=hidden, batch_size=batch, compile=False, threads=1)
-    agent = collect.SAC(39, 4, cfg, seed=0)
+    cfg = sac.SACConfig(hidden=hidden, batch_size=batch, compile=False, threads=1)
+    agent = sac.SAC(39, 4, cfg, seed=0)
     if make is not None:
         agent.critic_opt = make(list(agent.critic.values()), cfg.lr)
         agent.actor_opt = make([*agent.actor.values(), agent.log_alpha], cfg.lr)
@@ -212,7 +213,7 @@ def sac_adam_agent(hidden: int, adam: str, batch: int = 256) -> collect.SAC:
 
 
 def bench_sac_adam(widths=(256, 1024), batch=256, min_time=1.0):
-    """collect.py's hand-written Adam (collect.Adam, `_foreach` ops) against torch's, each inside
+    """collect.py's hand-written Adam (sac.Adam, `_foreach` ops) against torch's, each inside
     the compiled SAC update at Meta-World's (256) and DMControl's paper (1024) width: SAC updates/s,
     interleaved rounds (best of 3, compiling not timed), and each torch variant's rate over ours."""
     out = {"batch": batch}

@@ -165,13 +165,17 @@ def resolve_tasks(suite: str | None = None, tasks: str | None = None) -> list[st
         names = [canonical_task(t) for t in tasks.split(",") if t.strip()]
         if not names:
             raise UserError(f"--tasks {tasks!r} names no task; e.g. --tasks hammer-v3,cheetah-run")
-        return names
-    names = []
-    for s in suite.lower().split("+"):
-        if s not in SUITES:
-            raise UserError(f"unknown suite {s!r}; valid suites: {', '.join(SUITES)} "
-                            "(join with '+')")
-        names += SUITES[s]
+    else:
+        names = []
+        for s in suite.lower().split("+"):
+            if s not in SUITES:
+                raise UserError(f"unknown suite {s!r}; valid suites: {', '.join(SUITES)} "
+                                "(join with '+')")
+            names += SUITES[s]
+    twice = sorted({t for t in names if names.count(t) > 1})
+    if twice:   # a task named twice would be trained on twice
+        raise UserError(f"{'--tasks' if tasks else '--suite'} names {', '.join(twice)} more than "
+                        "once; name each task once")
     return names
 
 
@@ -443,10 +447,12 @@ def read_checkpoint(path, device="cpu") -> dict:
                         "foreign file; make it again with the stage that wrote it")
 
 
-def task_score(result: dict) -> float | None:
-    """The paper's per-task measure of one evaluated task: success rate on Meta-World, normalized
-    score on DMControl (None where undefined: the data's mean return equals random's)."""
-    return result["success_rate"] if "success_rate" in result else result.get("normalized_score")
+def task_score(task: str, result: dict) -> float:
+    """The paper's per-task measure of one evaluated task: the success rate on Meta-World, the
+    normalized score (paper constants) of its mean return on DMControl."""
+    if domain_of(task) == "metaworld":
+        return result["success_rate"]
+    return normalized_score(task, result["return"])
 
 
 def episode_stats(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
@@ -606,16 +612,19 @@ def load_dataset(path, verify: bool = True) -> Dataset:
     return Dataset(path, meta, arrays)
 
 
-def normalized_score(task: str, score: float, meta: dict | None = None) -> float:
-    """DMControl's data-normalized score (score - random) / (data mean - random) (appendix
-    'Environments'). The random reference is the paper's random-policy return (a property of the
-    task; `--policy random` measures it); the data mean is the dataset's own when we collected it,
-    the paper's for imported data."""
+def normalized_score(task: str, score: float) -> float:
+    """DMControl's data-normalized score with the paper's constants (appendix 'Environments'):
+    (score - random) / (authors' data mean - random), the same for every dataset."""
     random, data_mean = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))]
-    if meta is not None and meta.get("collector") != "import" and meta["return_mean"] > random:
-        # (a dataset no better than random has no scale: the paper's mean then)
-        data_mean = meta["return_mean"]
     return (score - random) / (data_mean - random)
+
+
+def own_data_score(task: str, score: float, meta: dict) -> float | None:
+    """The same with our dataset's mean return in place of the authors': how close the model comes
+    to the data it imitates (None where that mean is no better than random: no scale)."""
+    random = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))][0]
+    data_mean = meta["return_mean"]
+    return (score - random) / (data_mean - random) if data_mean > random else None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -656,27 +665,31 @@ def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[
     return data, {"collector": "random"}
 
 
+def noise_schedule(episodes: int, start: float, end: float, frac: float) -> np.ndarray:
+    """The random-action rate of each episode: falls linearly from `start` (first episode) to `end`
+    over the first `frac` of the episodes and stays there, the shape of a SAC replay buffer (the
+    paper's data): a short random phase, then mostly competent behaviour."""
+    if episodes == 1:
+        return np.array([end])
+    fall = max(1, round(frac * episodes))   # episodes over which the rate falls
+    return np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [start, end])
+
+
 def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0,
                      noise_end: float = 0.0, noise_frac: float = 0.25,
                      progress=None) -> tuple[dict, dict]:
-    """Meta-World's scripted expert, epsilon-random: with probability eps a step takes a uniform
-    random action. eps falls linearly from `noise_start` (first episode) to `noise_end` over the
-    first `noise_frac` of the episodes and stays there, the shape of a SAC replay buffer (the
-    paper's data): a short random phase, then mostly competent behaviour. noise_frac 1 spreads the
-    fall over the whole dataset."""
+    """Meta-World's scripted expert, epsilon-random under `noise_schedule`: with the episode's rate
+    a step takes a uniform random action."""
     spec = task_spec(task)
     if spec.domain != "metaworld":
         raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; "
-                        "use sac or random")
+                        "use expert, sac or random")
     import warnings
     from metaworld.policies import ENV_POLICY_MAP
     # metaworld's experts warn about their own gains
     warnings.filterwarnings("ignore", message="Constant.*may be too high")
     expert, rng = ENV_POLICY_MAP[spec.name](), np.random.default_rng(seed)
-    fall = max(1, round(noise_frac * episodes))  # episodes over which eps falls
-    eps = np.array([noise_end])
-    if episodes > 1:
-        eps = np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [noise_start, noise_end])
+    eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
     def policy(obs, ep):
         if rng.random() < eps[ep]:
@@ -688,7 +701,27 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
                   "noise_frac": noise_frac}
 
 
+def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0,
+                   noise_end: float = 0.0, noise_frac: float = 0.25, progress=None,
+                   root: Path | None = None) -> tuple[dict, dict]:
+    """A shipped DMControl expert (see `train_expert`) under the same schedule; its competent
+    steps sample the SAC policy, as the actions in a replay buffer are."""
+    spec = task_spec(task)
+    expert, rng = Expert(task, root or EXPERTS), np.random.default_rng(seed)
+    eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
+    def policy(obs, ep):
+        if rng.random() < eps[ep]:
+            return rng.uniform(-1, 1, spec.act_dim)
+        return expert.act(obs[spec.index], rng)
+
+    data = rollout(task, episodes, seed, policy, progress)
+    return data, {"collector": "expert", "expert_sha256": sha256(expert_path(task, root or EXPERTS)),
+                  "noise_start": noise_start, "noise_end": noise_end, "noise_frac": noise_frac}
+
+
+# --------------------------------------------------------------------------------------------------
+# SAC's replay buffer as a dataset (`--policy sac`, the paper's collector)
 
 # `--preset` of `--policy sac`: the paper's networks and budgets, and a budget for a 2-core CPU
 # (the 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide
@@ -1042,7 +1075,7 @@ def summary_table(out: Path, tasks: list[str]) -> str:
         rnd, ns = "-", "-"
         if spec.domain == "dmcontrol":
             rnd = f"{DMC_RANDOM_AND_DATA_MEAN[t][0]:.1f}"
-            ns = f"{normalized_score(t, m['return_mean'], {'collector': 'import'}):.2f}"
+            ns = f"{normalized_score(t, m['return_mean']):.2f}"
         rows.append(f"| {t} | {m['episodes']} | {m['transitions']} | {m['return_mean']:.1f} | "
                     f"{m['return_max']:.1f} | {sr} | {rnd} | {ns} |")
     return "\n".join(rows)
@@ -1084,17 +1117,19 @@ def make_parser() -> ArgumentParser:
                    "(give this or --tasks)")
     p.add_argument("--tasks", help="comma-separated task names, e.g. hammer-v3,cheetah-run "
                    "(give this or --suite)")
-    p.add_argument("--policy", choices=["sac", "scripted", "random"], default="scripted",
+    p.add_argument("--policy", choices=["sac", "scripted", "expert", "random"],
                    help="the collector: SAC's replay buffer (the paper's), Meta-World's scripted "
-                   "experts, or uniform random actions")
+                   "experts, the shipped DMControl experts (experts/), or uniform random actions "
+                   "(default: scripted on Meta-World; on DMControl expert, sac at --preset paper)")
     p.add_argument("--preset", choices=list(SAC_PRESETS), default="small",
                    help="as in the other stages: data goes to data/<preset>; for sac also the "
                    "networks and budget: 'paper' (256/1024 wide, 2M/1M steps on Meta-World/"
                    "DMControl) or 'small' (256 wide, 100K/50K steps)")
     p.add_argument("--out", help="dataset root: writes OUT/<domain>/<task>/ (default: "
                    "data/<preset>)")
-    p.add_argument("--episodes", type=int, default=100,
-                   help="scripted, random: episodes per task")
+    p.add_argument("--episodes", type=int,
+                   help="scripted, expert, random: episodes per task (default: 100 on Meta-World, "
+                   "50 on DMControl, whose episodes are 5x longer)")
     p.add_argument("--steps", type=int, help="sac: environment steps per task (default: the "
                    "preset's)")
     p.add_argument("--eval-every", type=int, default=10_000,
@@ -1109,16 +1144,19 @@ def make_parser() -> ArgumentParser:
                         "(AMX, AVX512-BF16; elsewhere fp32). They round otherwise than fp32, so "
                         "the two collect other data from the same seed")
     p.add_argument("--noise-start", type=float, default=1.0,
-                   help="scripted: random-action rate of the first episode")
+                   help="scripted, expert: random-action rate of the first episode")
     p.add_argument("--noise-end", type=float, default=0.0,
-                   help="scripted: random-action rate after the fall")
+                   help="scripted, expert: random-action rate after the fall")
     p.add_argument("--noise-frac", type=float, default=0.25,
-                   help="scripted: fraction of the episodes over which the rate falls (1: all)")
+                   help="scripted, expert: fraction of the episodes over which the rate falls "
+                   "(1: all)")
     p.add_argument("--seed", type=int, default=0, help="seed of the environments and collectors")
     p.add_argument("--import", dest="import_path", metavar="PATH",
                    help="convert the authors' released data at PATH instead of collecting")
     p.add_argument("--allow-pickle", action="store_true",
                    help="--import: read .pkl files too (they can run code)")
+    p.add_argument("--experts", default=str(EXPERTS), help="expert, --train-experts: the "
+                   "folder of the DMControl experts (<task>.pt, <task>.json)")
     p.add_argument("--train-experts", action="store_true",
                    help="train a SAC expert per DMControl task until its deterministic return "
                    "passes the authors' data mean (--steps: at most; default 500K) and write it "
@@ -1147,19 +1185,29 @@ def main(argv=None):
     tasks = resolve_tasks(args.suite, args.tasks)
     if args.train_experts:
         for task in tasks:
-            if (EXPERTS / f"{task}.json").exists():
+            if (Path(args.experts) / f"{task}.json").exists():
                 print(f"{task}: expert exists, skipped", file=sys.stderr)
                 continue
-            r = train_expert(task, args.seed, args.steps or 500_000, compile=args.compile)
+            r = train_expert(task, args.seed, args.steps or 500_000, root=Path(args.experts),
+                             compile=args.compile)
             print(f"{task}: {r['steps']} steps, {r['cpu_s'] / 60:.0f} CPU-min, return "
                   f"{r['return_mean']:.0f} (authors' data mean {r['paper_data_mean']:.0f}, "
                   f"random {r['paper_random']:.0f})", flush=True)
         return
-    if args.policy == "scripted":
-        bad = [t for t in tasks if domain_of(t) != "metaworld"]
+    def policy_of(task):
+        if args.policy:
+            return args.policy
+        if domain_of(task) == "metaworld":
+            return "scripted"
+        return "sac" if args.preset == "paper" else "expert"
+    for wrong, domain, hint in (("scripted", "dmcontrol", "expert, sac or random"),
+                                ("expert", "metaworld", "scripted, sac or random")):
+        bad = [t for t in tasks if policy_of(t) == wrong and domain_of(t) == domain]
         if bad:
-            raise UserError(f"--policy scripted has experts for Meta-World only, not "
-                            f"{', '.join(bad)}")
+            raise UserError(f"--policy {wrong} has no experts for {', '.join(bad)}; use {hint}")
+    for t in tasks:   # a missing or torn expert file: before any work
+        if policy_of(t) == "expert":
+            Expert(t, Path(args.experts))
     check_writable(out, sorted({out / domain_of(t) for t in tasks}))
     for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs; a live collector's are kept
         pid = d.name.rsplit("-", 1)[1]
@@ -1172,17 +1220,22 @@ def main(argv=None):
         spec = task_spec(task)
         label = f"[{i + 1}/{len(tasks)}] {task}"
         t0 = time.time()
-        if args.policy == "sac":
+        policy = policy_of(task)
+        if policy == "sac":
             data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset,
                                      args.eval_every, args.eval_episodes, args.ckpt_every,
                                      args.compile, args.bf16)
         else:
-            prog = Progress(args.episodes * spec.max_steps, label)
-            if args.policy == "random":
-                data, info = collect_random(task, args.episodes, args.seed, prog)
+            episodes = args.episodes or (100 if spec.domain == "metaworld" else 50)
+            prog = Progress(episodes * spec.max_steps, label)
+            noise = (args.noise_start, args.noise_end, args.noise_frac)
+            if policy == "random":
+                data, info = collect_random(task, episodes, args.seed, prog)
+            elif policy == "scripted":
+                data, info = collect_scripted(task, episodes, args.seed, *noise, prog)
             else:
-                data, info = collect_scripted(task, args.episodes, args.seed, args.noise_start,
-                                              args.noise_end, args.noise_frac, prog)
+                data, info = collect_expert(task, episodes, args.seed, *noise, prog,
+                                            Path(args.experts))
         info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
         if "success_rate" in data:
             info["success_rate"] = data.pop("success_rate")

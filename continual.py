@@ -263,8 +263,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                 learner.consolidate(net, datasets[task], cfg.fisher_batches, cfg.batch_size, device,
                                     seed=cfg.seed * 1000 + i)
             save_state(net, sub / "state.pt")
-            collect.write_json(sub / "done.json", {"row": [collect.task_score(ev["tasks"][t])
-                                                           for t in tasks], "eval": ev})
+            row = [collect.task_score(t, ev["tasks"][t]) for t in tasks]
+            collect.write_json(sub / "done.json", {"row": row, "eval": ev})
             trained += 1
         elif (i == len(tasks) - 1
               or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists()):

@@ -280,17 +280,14 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
             r["success_rate"] = float(success[i].mean())  # the flag at the last step (the authors')
             r["success_rate_any"] = float(success_any[i].mean())
         else:
-            # data-normalized (appendix 'Environments'):
-            # the dataset's own mean where we collected it
-            meta = targets[task].meta if isinstance(targets[task], collect.Dataset) else None
-            with np.errstate(divide="ignore", invalid="ignore"):
-                score = float(collect.normalized_score(task, r["return"], meta))
-            # undefined: data mean = random's
-            r["normalized_score"] = score if math.isfinite(score) else None
+            r["normalized_score"] = collect.normalized_score(task, r["return"])  # paper constants
+            if isinstance(targets[task], collect.Dataset) and targets[task].meta.get(
+                    "collector") != "import":   # beside it: by our own dataset's mean return
+                r["normalized_score_own_data"] = collect.own_data_score(
+                    task, r["return"], targets[task].meta)
         per_task[task] = r
     mw = [r["success_rate"] for r in per_task.values() if "success_rate" in r]
-    dmc = [r["normalized_score"] for r in per_task.values()
-           if r.get("normalized_score") is not None]
+    dmc = [r["normalized_score"] for r in per_task.values() if "normalized_score" in r]
     # the paper's 'Mean Reward'
     agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
     if mw:

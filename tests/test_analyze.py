@@ -80,9 +80,15 @@ CL_SETTINGS = dict(steps=60, batch_size=32, lr=None, lr_scale=1.0, eval_every=0,
 
 
 def result(task, score, ret=500.0):
-    """One task's evaluation as the stages write it."""
-    key = "success_rate" if collect.domain_of(task) == "metaworld" else "normalized_score"
-    return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0, key: score}
+    """One task's evaluation as the stages write it (on DMControl the return that scores `score`
+    by the paper's constants: analyze recomputes the score from it)."""
+    if collect.domain_of(task) == "metaworld":
+        return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0,
+                "success_rate": score}
+    random, data_mean = collect.DMC_RANDOM_AND_DATA_MEAN[task]
+    ret = random + score * (data_mean - random)
+    return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0,
+            "normalized_score": score}
 
 
 def evaluation(scores: dict) -> dict:

@@ -215,13 +215,19 @@ def test_import_the_authors_layouts(tmp_path):
     np.testing.assert_array_equal(che.observations[1000:], h5trajs[1]["states"])
     cp = collect.load_dataset(tmp_path / "data" / "dmcontrol" / "cartpole-balance")
     assert list(cp.episode_ends) == [1000, 2000] and cp.meta["collector"] == "import"
-    # imported data normalizes with the paper's constants
-    rnd, mean = collect.DMC_RANDOM_AND_DATA_MEAN["cartpole-balance"]
-    assert collect.normalized_score("cartpole-balance", mean, cp.meta) == pytest.approx(1.0)
-    assert collect.normalized_score("cartpole-balance", rnd, cp.meta) == pytest.approx(0.0)
-    # our own data normalizes with the dataset's mean return
-    ours = {"collector": "sac", "return_mean": 600.0}
-    assert collect.normalized_score("cartpole-balance", 600.0, ours) == 1.0
+
+
+def test_normalized_score_uses_the_papers_constants():
+    # cheetah-run: random 3.207, the authors' data mean 324.045; (162.0 - 3.207) / 320.838
+    assert collect.normalized_score("cheetah-run", 162.0) == pytest.approx(0.494932, abs=1e-6)
+    assert collect.normalized_score("cheetah_run", 3.207) == 0.0
+    assert collect.normalized_score("walker-walk", 773.174) == pytest.approx(1.0)
+    # every DMC score of every stage goes through it, whatever the dataset's own mean
+    assert collect.task_score("cheetah-run", {"return": 162.0, "normalized_score": 9.9}) == \
+        pytest.approx(0.494932, abs=1e-6)
+    # beside it, labelled: by our own dataset's mean return (no scale at or below random)
+    assert collect.own_data_score("cheetah-run", 162.0, {"return_mean": 162.0}) == 1.0
+    assert collect.own_data_score("cheetah-run", 162.0, {"return_mean": 2.0}) is None
 
 
 def test_pickle_needs_the_flag(tmp_path):
@@ -261,6 +267,9 @@ def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
     torn.write_bytes(torn.read_bytes()[:50])
     small = _sac_state(tmp_path / "small", "pendulum-swingup", 5000, hidden=256)
     sac = ["--tasks", "pendulum-swingup", "--policy", "sac", "--no-compile"]
+    torn_expert = tmp_path / "torn-experts" / "cheetah-run.pt"
+    torn_expert.parent.mkdir()
+    torn_expert.write_bytes(b"PK\x03\x04 torn")
     cases = [
         (["--tasks", "reach", "--policy", "random", "--episodes", "0", "--out", out],
          "--episodes must be at least 1, got 0"),
@@ -281,7 +290,16 @@ def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
         (["--tasks", "hamer", "--out", out], "valid tasks"),
         (["--suite", "mt41", "--out", out], "valid suites"),
         (["--out", out], "give exactly one of --suite and --tasks"),
-        (["--tasks", "cheetah-run", "--policy", "scripted", "--out", out], "Meta-World only"),
+        (["--tasks", "cheetah-run", "--policy", "scripted", "--out", out],
+         "--policy scripted has no experts for cheetah-run"),
+        (["--tasks", "reach", "--policy", "expert", "--out", out],
+         "--policy expert has no experts for reach-v3"),
+        (["--tasks", "cheetah-run", "--experts", str(tmp_path / "none"), "--out", out],
+         "no expert for cheetah-run"),
+        (["--tasks", "cheetah-run", "--experts", str(torn_expert.parent), "--out", out],
+         "cheetah-run.pt: unreadable expert"),
+        (["--tasks", "reach,hammer,reach-v3", "--out", out], "names reach-v3 more than once"),
+        (["--suite", "cw10+mt50", "--out", out], "names faucet-close-v3, hammer-v3"),
         (["--check", "--out", str(tmp_path / "nothing")], "no datasets found"),
         (["--check", "--out", str(tmp_path / "data")], "observations.npy: unreadable or truncated"),
         (["--import", str(tmp_path / "missing"), "--out", out], "no such file"),

@@ -288,6 +288,7 @@ def test_bad_input_table(data, tmp_path, fails_in_one_line):
         ([*ok, "--steps", "ten"], "argument --steps: invalid int value"),
         ([*ok, "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
         ([*ok, "--tasks", "reach,nope"], "unknown task 'nope'"),
+        ([*ok, "--tasks", "reach,reach"], "names reach-v3 more than once"),
         ([*ok, "--out", a_file], "is a file, not a folder"),
         ([*ok, "--out", a_file / "run"], "is a file, not a folder"),
     ]

@@ -1,4 +1,4 @@
-"""collect.py's SAC: the fused update computes what a plain stable-baselines3-style SAC computes;
+"""sac.py: the fused update computes what a plain stable-baselines3-style SAC computes;
 the collection loop keeps the whole buffer and resumes exactly."""
 import copy
 import dataclasses
@@ -11,7 +11,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import collect as S
+import collect
+import sac as S
 
 
 # --------------------------------------------------------------------------------------------------
@@ -294,18 +295,18 @@ def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
     main once the dataset is written); a second call continues from it, environment RNG included,
     and gets the same data as the uninterrupted run."""
     kw = dict(ckpt_every=1000, eval_episodes=1, eval_every=1000, compile=False)
-    first, info = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
+    first, info = collect.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
     state = tmp_path / "dmcontrol" / ".pendulum-swingup.partial" / "sac_state.pt"
     assert torch.load(state, weights_only=True)["step"] == 1000
     assert [p.name for p in state.parent.iterdir()] == ["sac_state.pt"]   # atomic: no temp left
-    again, _ = S.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
+    again, _ = collect.collect_sac("pendulum-swingup", 1100, 0, tmp_path, **kw)
     for k in ("observations", "actions", "rewards", "episode_ends"):
         np.testing.assert_array_equal(again[k], first[k])
     assert first["observations"].shape == (1100, 3)
     assert list(first["episode_ends"]) == [1000, 1100]
     assert info["collector"] == "sac" and info["sac"]["hidden"] == 256 and info["updates"] == 1000
     # bf16 (the default) only where the CPU has it natively: emulated it is slower than fp32
-    assert info["sac"]["bf16"] is S.bf16_available(torch.device("cpu"))
+    assert info["sac"]["bf16"] is collect.bf16_available(torch.device("cpu"))
     assert [c["step"] for c in info["eval_curve"]] == [1000]
 
 
@@ -322,14 +323,14 @@ def test_sac_resume_state_problems_are_one_user_error(tmp_path):
     path = tmp_path / ".cheetah-run.partial" / "sac_state.pt"
     path.parent.mkdir()
     path.write_bytes(b"not a checkpoint")
-    with pytest.raises(S.UserError, match="unreadable SAC resume state .*delete "
+    with pytest.raises(collect.UserError, match="unreadable SAC resume state .*delete "
                        + re.escape(str(path.parent))) as e:
-        S.read_sac_state(path, cfg, 1000)
+        collect.read_sac_state(path, cfg, 1000)
     assert "weights_only" not in str(e.value)
     torch.save({"step": 500, "agent": {"config": dataclasses.asdict(cfg)}}, path)
     speed_only = dataclasses.replace(cfg, compile=False, bf16=False, threads=2)
-    assert S.read_sac_state(path, speed_only, 1000)["step"] == 500   # speed knobs may change
-    with pytest.raises(S.UserError, match=r"other settings \(hidden=256, now 1024\)"):
-        S.read_sac_state(path, S.SACConfig.dmcontrol(), 1000)
-    with pytest.raises(S.UserError, match="at step 500, past --steps 400"):
-        S.read_sac_state(path, cfg, 400)
+    assert collect.read_sac_state(path, speed_only, 1000)["step"] == 500   # speed knobs may change
+    with pytest.raises(collect.UserError, match=r"other settings \(hidden=256, now 1024\)"):
+        collect.read_sac_state(path, S.SACConfig.dmcontrol(), 1000)
+    with pytest.raises(collect.UserError, match="at step 500, past --steps 400"):
+        collect.read_sac_state(path, cfg, 400)
