@@ -215,7 +215,7 @@ def mean_or_nan(values) -> float:
     return float(np.mean(known)) if known else float("nan")
 
 
-def nan(x) -> float:
+def or_nan(x) -> float:
     return float("nan") if x is None else float(x)
 
 
@@ -303,27 +303,10 @@ class Group:
 # Reading the runs
 
 
-def read_metrics(path: Path) -> list[dict]:
-    """metrics.jsonl as a list of records: a torn last line (a run killed mid-write) is skipped,
-    a bad line before it is a corrupt file."""
-    if not path.exists():
-        return []
-    lines = path.read_text().splitlines()
-    records = []
-    for i, line in enumerate(lines):
-        try:
-            records.append(json.loads(line))
-        except ValueError:
-            if i < len(lines) - 1:
-                raise collect.UserError(f"{path}: corrupt JSON on line {i + 1}; remove that run "
-                                        "folder and run it again")
-    return records
-
-
 def curve(metrics: list, task: str) -> list:
     """(update, score) of every evaluation of `task` in metrics.jsonl."""
     evals = [r for r in metrics if task in r.get("tasks", {})]
-    return [(r["step"], nan(collect.task_score(task, r["tasks"][task]))) for r in evals]
+    return [(r["step"], or_nan(collect.task_score(task, r["tasks"][task]))) for r in evals]
 
 
 def suite_of(task: str) -> str:
@@ -335,7 +318,7 @@ def sequence_of(tasks: list) -> str:
     return next((s for s, ts in collect.SUITES.items() if ts == tasks), ",".join(tasks))
 
 
-def base_name(base: dict) -> str:
+def base_label(base: dict) -> str:
     """A pre-trained model by its run folder ('pretrain' for runs/small/pretrain/ckpt.pt)."""
     if base["path"]:
         return Path(base["path"]).parent.name or base["path"]
@@ -347,7 +330,7 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
     usual: the base most runs of its stage started from ("pretrained") and each task's dataset
     most runs of either stage trained on ("data"); a run on another is labelled so."""
     settings = {k: cfg["settings"].get(k) for k in ABLATIONS}
-    settings["pretrained"] = base_name(cfg["pretrained"])
+    settings["pretrained"] = base_label(cfg["pretrained"])
     changed = [k for k in ABLATIONS if k in cfg["changed"]]
     sha = cfg["pretrained"]["sha256"]
     if sha and sha != usual["pretrained"]:  # no base (ft-mt-scratch) is its method, not an ablation
@@ -367,13 +350,13 @@ def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
     settings = {**cfg["train"], **cfg.get("run", {})}  # the loop's settings and the run's (model)
     return PretrainRun(name=name, model_size=settings["model_size"], seed=settings["seed"],
                        step=ev.get("step"), tasks=ev.get("tasks", {}),
-                       metrics=read_metrics(run / "metrics.jsonl"))
+                       metrics=collect.read_jsonl(run / "metrics.jsonl"))
 
 
 def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[TaskRun]:
-    metrics = read_metrics(run / "metrics.jsonl")
+    metrics = collect.read_jsonl(run / "metrics.jsonl")
     return [TaskRun(**label_of(cfg, usual, [t]), suite=suite_of(t), task=t,
-                    score=nan(collect.task_score(t, r)),
+                    score=or_nan(collect.task_score(t, r)),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
                     curve=curve(metrics, t), path=name)
             for t, r in res["tasks"].items()]
@@ -390,15 +373,22 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
     returns = np.array([[ev[t]["return"] for t in tasks] for ev in evals])
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
-                        scores=dict(zip(tasks, map(nan, matrix[-1]))),
-                        forgetting=dict(zip(tasks, map(nan, np.diag(matrix) - matrix[-1]))),
+                        scores=dict(zip(tasks, map(or_nan, matrix[-1]))),
+                        forgetting=dict(zip(tasks, map(or_nan, np.diag(matrix) - matrix[-1]))),
                         ret=res.get("mean_return"), ret_forgetting=ret_forgetting,
-                        fraction=res.get("trainable_fraction"), before=res.get("pretrain_before"),
-                        after=res.get("pretrain_after"), path=name)]
+                        fraction=res.get("trainable_fraction"),
+                        before=retention(run.parent / "pretrain_before.json"),
+                        after=retention(run / "pretrain_after.json"), path=name)]
+
+
+def retention(path: Path) -> dict | None:
+    """The pre-training tasks' aggregates of --eval-pretrain, recomputed from the per-task results
+    (DMControl by the paper's constants)."""
+    return collect.aggregate_scores(collect.read_json(path)["tasks"]) if path.exists() else None
 
 
 @contextmanager
-def reading(run: Path):
+def missing_fields_named(run: Path):
     """A field missing from a run's JSON: one line naming the run, not a traceback."""
     try:
         yield
@@ -420,7 +410,7 @@ def find_runs(root: Path, notes: list) -> dict:
             notes.append(f"skipped: {path}: no \"stage\" of pretrain, finetune or continual")
     runs = {"pretrain": [], "single": [], "continual": []}
     for run, cfg, name in found["pretrain"]:
-        with reading(run):
+        with missing_fields_named(run):
             runs["pretrain"].append(read_pretrain(run, cfg, name))
     hashes = defaultdict(Counter)  # task -> its datasets' hashes over every run of either stage
     for _, cfg, _ in found["finetune"] + found["continual"]:
@@ -433,7 +423,7 @@ def find_runs(root: Path, notes: list) -> dict:
         bases.pop(None, None)
         usual = dict(pretrained=bases.most_common(1)[0][0] if bases else None, data=data)
         for run, cfg, name in found[stage]:
-            with reading(run):
+            with missing_fields_named(run):
                 if (run / "results.json").exists():
                     res = collect.read_json(run / "results.json")
                     runs[kind] += read(run, cfg, res, usual, name)
@@ -614,7 +604,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row = {"run": run.name, "model": run.model_size, "seed": run.seed}
         for domain, key, suite in (("metaworld", "metaworld_success_rate", "MT40"),
                                    ("dmcontrol", "dmcontrol_normalized_score", "DMC10")):
-            scores = {t: [nan(collect.task_score(t, r))] for t, r in run.tasks.items()
+            scores = {t: [or_nan(collect.task_score(t, r))] for t, r in run.tasks.items()
                       if collect.domain_of(t) == domain}
             row[f"{SHORT[domain]} tasks"] = len(scores)
             row[f"{MEASURE[domain]} IQM [95% CI]"] = aggregate(scores, resamples)
@@ -625,8 +615,9 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row["step"] = run.step
         rows.append(row)
         task_rows += [{"run": run.name, "task": t, "domain": collect.domain_of(t),
-                       "score": nan(collect.task_score(t, r)),
-                       "success at any step": nan(r.get("success_rate_any")), "return": r["return"]}
+                       "score": or_nan(collect.task_score(t, r)),
+                       "success at any step": or_nan(r.get("success_rate_any")),
+                       "return": r["return"]}
                       for t, r in run.tasks.items()]
     write_table(out, "pretrain", rows, "Pre-training: the MDDT on its own tasks (section 3.1). "
                 + ci_note(resamples), written)

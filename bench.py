@@ -3,6 +3,7 @@
     python bench.py            # a readable report
     python bench.py --json     # the same figures as one JSON object
     python bench.py --only data,sac
+    python bench.py --large    # also the paper's shapes (tens of minutes on a 2-core CPU)
 
 Sections: `env` (our environment code and scripted collection vs raw simulator stepping),
 `data` (sampling context windows from a 10M-transition memory-mapped dataset), `sac` (SAC
@@ -102,7 +103,7 @@ def make_big_dataset(folder: Path, n=10_000_000, task="push-v3"):
     return path
 
 
-def bench_data(n=10_000_000, batch=1024, context=5):
+def bench_data(n=1_000_000, batch=1024, context=5):
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
         t0 = time.perf_counter()
         path = make_big_dataset(Path(tmp), n)
@@ -141,21 +142,21 @@ def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool
     return n / (time.perf_counter() - t0)
 
 
-def bench_sac():
-    """SAC updates/s at batch 256 for the paper's Meta-World (256 wide) and DMControl (1024 wide)
-    networks: a plain eager fp32 update vs compiled, and compiled with bf16 hidden layers
-    (collect.py's default)."""
+def bench_sac(widths=(256,)):
+    """SAC updates/s at batch 256 for the paper's Meta-World network (256 wide; --large also
+    DMControl's 1024): a plain eager fp32 update vs compiled, and compiled with bf16 hidden layers
+    where bf16 is native (collect.py's default)."""
     out = {}
     variants = (("eager_fp32", dict(compile=False, bf16=False)),
                 ("compiled_fp32", dict(compile=True, bf16=False)),
-                ("compiled_bf16", dict(compile=True, bf16=True)))
-    for hidden in (256, 1024):
+                ("compiled_bf16", dict(compile=True, bf16=True)))[:1 + len(dtypes())]
+    best = variants[-1][0]
+    for hidden in widths:
         n = 200 if hidden == 256 else 40
         for name, kw in variants:
             out[f"{hidden}_{name}_updates_per_s"] = sac_updates_per_s(hidden, n=n, **kw)
         rate = {name: out[f"{hidden}_{name}_updates_per_s"] for name, _ in variants}
-        out[f"{hidden}_speedup_compiled_bf16_vs_eager_fp32"] = (
-            rate["compiled_bf16"] / rate["eager_fp32"])
+        out[f"{hidden}_speedup_{best}_vs_eager_fp32"] = rate[best] / rate["eager_fp32"]
     return out
 
 
@@ -251,7 +252,13 @@ def mddt_inputs(B, T=5, act_dims=(4, 6, 1, 2, 6), seed=0):
             "act_mask": torch.arange(6) < dims[:, None]}
 
 
-def matmul_peak(dtype, n=4096):
+def dtypes() -> tuple:
+    """The dtypes worth timing here: fp32, and bf16 only where it is native (elsewhere it is
+    emulated, slower than fp32, and no stage uses it)."""
+    return ("fp32", "bf16") if collect.bf16_available(torch.device("cpu")) else ("fp32",)
+
+
+def matmul_peak(dtype, n=2048):
     """This machine's matmul FLOP/s in `dtype`: the ceiling the training figures are a fraction
     of."""
     a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
@@ -267,19 +274,20 @@ def train_flops_per_token(cfg):
     return 6 * n_matmul + 12 * L * T * d
 
 
-def bench_train(sizes=("small", "40M"), batch=32, loop=None):
+def bench_train(sizes=("small",), batch=32, loop=None):
     """Training tokens/s of the MDDT at each size in fp32 and under bf16 autocast, and the matmul
     FLOP/s that means (train_flops_per_token) as a fraction of this machine's measured peak in the
     same dtype."""
     import model as M
-    out, peaks = [], {"fp32": matmul_peak(torch.float32), "bf16": matmul_peak(torch.bfloat16)}
+    kinds = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    out, peaks = [], {d: matmul_peak(kinds[d]) for d in dtypes()}
     for size in sizes:
         cfg = M.config_for(size)
         net = M.MDDT(cfg)
         opt = net.configure_optimizer()
         B, T = batch, cfg.context
         mb = mddt_inputs(B, T, act_dims=(6,))
-        for dtype in ("fp32", "bf16"):
+        for dtype in dtypes():
             def step():
                 with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
                     pred = net(**mb)
@@ -308,7 +316,8 @@ def synthetic_datasets(root: Path, tasks=("push-v3", "walker-walk"), n=20_000) -
     return out
 
 
-def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1, 2)):
+def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1,),
+                     variants=("default",)):
     """Updates/s and tokens/s of the real loop, pretrain.train itself (sampling, forward, backward,
     clip, optimizer, logging), at the `tiny` and `small` presets' shapes and dropout, on two tasks
     of two domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and
@@ -321,7 +330,7 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
         for size, batch in shapes:
             preset = pretrain.PRESETS[size]
             for n_threads in threads:
-                for variant in ("default", "compiled"):
+                for variant in variants:
                     out = Path(tmp) / f"{size}-{variant}-{n_threads}"
                     run = pretrain.PretrainConfig(model_size=size, suite=None,
                                                   dropout=preset.get("dropout", 0.2),
@@ -362,7 +371,7 @@ def bench_decode(size="small", n_envs=50):
     # same actions
     assert torch.equal(net.act(**x), torch.cat([net.act_reference(**o) for o in one]))
     out = {"size": size, "envs": B}
-    for dtype in ("fp32", "bf16"):
+    for dtype in dtypes():
         with torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bf16"):
             batched = timed(lambda: net.act(**x))
             single = timed(lambda: [net.act_reference(**o) for o in one], min_time=3.0)
@@ -399,7 +408,7 @@ def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "d
             vec.step(np.random.uniform(-1, 1, (len(names), collect.MAX_ACT_DIM)))
     sim = steps * timed(raw, min_time=0.1)
     out = {"size": size, "envs": len(names), "sim_steps_per_s": sim}
-    for dtype in ("fp32", "bf16"):
+    for dtype in dtypes():
         t0 = time.perf_counter()
         pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0,
                           bf16=dtype == "bf16", label="bench eval")
@@ -432,11 +441,12 @@ def bench_l2m(size="small", batch=128, n_envs=50):
         nets[name] = net, method, net.configure_optimizer(0.0, 1e-4)
     mb, x = mddt_inputs(batch), mddt_inputs(n_envs, seed=1)
     task = torch.zeros(batch, dtype=torch.long)
+    bf16 = collect.bf16_available(torch.device("cpu"))
 
     def train_step(name):
         net, method, opt = nets[name]
         kw, aux = method(net, mb, task)
-        with torch.autocast("cpu", torch.bfloat16):
+        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
             pred = net(**mb, **kw)
         (net.loss(pred.float(), mb["actions"], mb["act_mask"]) + aux.get("loss", 0)).backward()
         opt.step()
@@ -446,7 +456,7 @@ def bench_l2m(size="small", batch=128, n_envs=50):
     def decode(name):
         net, method, _ = nets[name]
         net.eval()
-        with torch.autocast("cpu", torch.bfloat16):
+        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
             net.act(**x, **method(net, x, task[:n_envs])[0])
         net.train()
 
@@ -456,7 +466,7 @@ def bench_l2m(size="small", batch=128, n_envs=50):
                      "l2m_decode_steps_per_s": lambda: decode("l2m")}, min_time=2.0)
     nets["l2m"][0].peft.eval()
     picked = nets["l2m"][0].peft(nets["l2m"][0], x)[1]["idx"].unique().numel()
-    return {"size": size, "batch": batch, "envs": n_envs, "dtype": "bf16", **rates,
+    return {"size": size, "batch": batch, "envs": n_envs, "dtype": used_dtype(), **rates,
             "l2m_keys_used_in_decode": picked,
             "l2m_train_step_cost_vs_lora":
                 rates["lora_train_steps_per_s"] / rates["l2m_train_steps_per_s"],
@@ -466,10 +476,35 @@ def bench_l2m(size="small", batch=128, n_envs=50):
 
 
 
+def bench_experts(tasks=None, episodes=20, seed=30_000):
+    """The data's ceiling: Meta-World's scripted experts without noise, plain (`--no-hold`) and
+    holding success (collect.HoldingExpert), success at the last step (the paper's metric) and at
+    any step, over `episodes` episodes from a seed no collector or evaluation uses."""
+    rows = []
+    for task in tasks or collect.SUITES["mt50"]:
+        row = {"task": task}
+        for hold in (False, True):
+            data, _ = collect.collect_scripted(task, episodes, seed, 0.0, 0.0, hold=hold)
+            name = "hold" if hold else "plain"
+            row |= {f"{name}_last": data["success_rate"], f"{name}_any": data["success_rate_any"]}
+        rows.append(row)
+        print(f"experts {task}: plain {row['plain_last']:.2f} / {row['plain_any']:.2f}, holding "
+              f"{row['hold_last']:.2f} / {row['hold_any']:.2f}", file=sys.stderr)
+    cw10 = [r for r in rows if r["task"] in collect.SUITES["cw10"]]
+    summary = {}
+    for name in ("plain", "hold"):
+        last = np.array([r[f"{name}_last"] for r in rows])
+        summary |= {f"{name}_mean_last": float(last.mean()),
+                    f"{name}_tasks_at_0.9": int((last >= 0.9).sum()),
+                    f"{name}_cw10_mean_last": float(np.mean([r[f"{name}_last"] for r in cw10]))
+                    if cw10 else None}
+    return {"episodes": episodes, "seed": seed, "tasks": rows, **summary}
+
+
 # The imitation check: scripted data -> a single-task MDDT -> closed-loop success. What `small` is
 # built on.
 # collect.py's defaults
-LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25)
+LEARN_DATA = dict(episodes=100, noise_start=1.0, noise_end=0.0, noise_frac=0.25, hold=1.0)
 # the recipe of the small preset (standardised states, history dropout 0.5, no dropout) on the tiny
 # model
 LEARN_TRAIN = dict(model_size="tiny", steps=6000, batch_size=64, lr=1e-3, warmup_steps=500,
@@ -501,11 +536,10 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
             cpu0, wall0 = time.process_time(), time.perf_counter()
             root = Path(data_root or tmp)
             if not collect.is_complete(root, task):
-                arrays, info = collect.collect_scripted(task, data_cfg["episodes"], 0,
-                                                        data_cfg["noise_start"],
-                                                        data_cfg["noise_end"],
-                                                        data_cfg["noise_frac"])
-                info["success_rate"] = arrays.pop("success_rate")
+                arrays, info = collect.collect_scripted(
+                    task, data_cfg["episodes"], 0, data_cfg["noise_start"], data_cfg["noise_end"],
+                    data_cfg["noise_frac"], hold=bool(data_cfg["hold"]))
+                info |= {k: arrays.pop(k) for k in ("success_rate", "success_rate_any")}
                 collect.write_dataset(root, task, arrays, info)
             spec = collect.task_spec(task)
             datasets = {task: collect.load_dataset(root / spec.domain / spec.name)}
@@ -519,6 +553,8 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
             rows.append({"task": task, "success": ev["success_rate"],
                          "success_any": ev["success_rate_any"], "return": ev["return"],
                          "data_return_mean": datasets[task].meta["return_mean"],
+                         "data_success": datasets[task].meta.get("success_rate"),
+                         "data_success_any": datasets[task].meta.get("success_rate_any"),
                          "updates": loop.steps, "cpu_s": time.process_time() - cpu0,
                          "wall_s": time.perf_counter() - wall0})
             print(f"learn {task}: success {ev['success_rate']:.2f} "
@@ -554,8 +590,13 @@ def parse_overrides(text: str) -> dict:
 
 SECTIONS = {"env": bench_env, "data": bench_data, "sac": bench_sac, "sac_adam": bench_sac_adam,
             "train": bench_train, "decode": bench_decode, "eval": bench_eval, "l2m": bench_l2m,
-            "learn": bench_learn}
-NOT_DEFAULT = ("sac_adam", "learn")   # a one-off optimizer comparison (8 compiles); learn trains
+            "experts": bench_experts, "learn": bench_learn}
+# a one-off optimizer comparison (8 compiles); the experts' ceiling and learn roll out and train
+NOT_DEFAULT = ("sac_adam", "experts", "learn")
+# --large: the paper's shapes and every variant (tens of minutes on a 2-core CPU)
+LARGE = {"data": dict(n=10_000_000), "sac": dict(widths=(256, 1024)),
+         "train": dict(sizes=("small", "40M"),
+                       loop=dict(threads=(1, 2), variants=("default", "compiled")))}
 
 
 def main():
@@ -564,18 +605,22 @@ def main():
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--only", default=",".join(k for k in SECTIONS if k not in NOT_DEFAULT),
                    help=f"comma-separated sections of {', '.join(SECTIONS)}")
-    p.add_argument("--tasks", help="learn: comma-separated Meta-World tasks (default: the eight "
-                   "of its docstring)")
+    p.add_argument("--tasks", help="learn, experts: comma-separated Meta-World tasks (default: "
+                   "learn's eight of its docstring; experts: all 50)")
     p.add_argument("--set", help="learn: overrides, e.g. 'steps=500,lr=3e-4,state_norm=1' "
                    "(default: none)")
     p.add_argument("--data", help="learn: reuse (or write) the scripted datasets here (default: "
                    "a temporary folder)")
+    p.add_argument("--large", action="store_true", help="also the paper's shapes: a 10M-transition "
+                   "dataset, 1024-wide SAC, the 40M MDDT, 2 threads and torch.compile")
     args = p.parse_args()
     names = [s.strip() for s in args.only.split(",") if s.strip()]
     learn = dict(overrides=parse_overrides(args.set or ""), data_root=args.data)
-    if args.tasks:
-        learn["tasks"] = [t for t in args.tasks.split(",") if t.strip()]
+    tasks = collect.resolve_tasks(tasks=args.tasks) if args.tasks else None
+    if tasks:
+        learn["tasks"] = tasks
     SECTIONS["learn"] = lambda: bench_learn(**learn)
+    SECTIONS["experts"] = lambda: bench_experts(tasks)
     bad = [s for s in names if s not in SECTIONS]
     if bad:
         raise collect.UserError(f"unknown section(s) {', '.join(bad)}; choose from "
@@ -584,7 +629,9 @@ def main():
                           "cores": os.cpu_count(), "python": platform.python_version()}}
     for name in names:
         print(f"running {name} ...", file=sys.stderr, flush=True)
-        result[name] = SECTIONS[name]()
+        t0 = time.perf_counter()
+        result[name] = SECTIONS[name](**(LARGE.get(name, {}) if args.large else {}))
+        print(f"{name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
         if not args.json:
             for k, v in result[name].items():
                 value = f"{v:>14,.3f}" if isinstance(v, float) else v

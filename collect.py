@@ -38,7 +38,8 @@ os.environ.setdefault("MUJOCO_GL", "disable")  # no rendering: don't look for a 
 import numpy as np
 import torch
 
-from sac import SAC, SACConfig, policy as sac_policy, sac_collect, sac_evaluate
+import sac
+from sac import SAC, SACConfig
 
 # --------------------------------------------------------------------------------------------------
 # Facts from the paper and the authors' release (appendix 'Environments', 'MDDT', 'Dataset')
@@ -183,7 +184,7 @@ def domain_of(task: str) -> str:
     return "metaworld" if task.endswith("-v3") else "dmcontrol"
 
 
-def base_name(task: str) -> str:
+def paper_name(task: str) -> str:
     """The paper's name without the Meta-World version: the key of the constant tables above."""
     return task[:-3] if task.endswith("-v3") else task
 
@@ -436,6 +437,22 @@ def read_json(path) -> dict:
                         "was edited: remove that run folder and run it again")
 
 
+def read_jsonl(path, upto: int | None = None) -> list[dict]:
+    """The records of a .jsonl file (metrics.jsonl; none if it is missing). A torn last line (a run
+    killed mid-write) is dropped, a bad line before it is a corrupt file; `upto`: only the records
+    of steps up to it (a resumed run drops what it logged after its checkpoint)."""
+    lines = Path(path).read_text().splitlines() if Path(path).exists() else []
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except ValueError:
+            if i < len(lines) - 1:
+                raise UserError(f"{path}: corrupt JSON on line {i + 1}; remove that run folder "
+                                "and run it again")
+    return [r for r in records if upto is None or r["step"] <= upto]
+
+
 def read_checkpoint(path, device="cpu") -> dict:
     """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
     try:
@@ -453,6 +470,21 @@ def task_score(task: str, result: dict) -> float:
     if domain_of(task) == "metaworld":
         return result["success_rate"]
     return normalized_score(task, result["return"])
+
+
+def aggregate_scores(per_task: dict) -> dict:
+    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's 'Mean
+    Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
+    normalized score."""
+    mw = [r for t, r in per_task.items() if domain_of(t) == "metaworld"]
+    dmc = [task_score(t, r) for t, r in per_task.items() if domain_of(t) == "dmcontrol"]
+    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
+    if mw:
+        agg["metaworld_success_rate"] = float(np.mean([r["success_rate"] for r in mw]))
+        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in mw]))
+    if dmc:
+        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
+    return agg
 
 
 def episode_stats(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
@@ -521,7 +553,7 @@ class Dataset:
     def target_return(self) -> float:
         """What acting conditions on: the dataset's maximum return (appendix 'Pre-training')."""
         if self.meta.get("collector") == "import":
-            return PAPER_TARGET_RETURN[base_name(self.spec.name)]
+            return PAPER_TARGET_RETURN[paper_name(self.spec.name)]
         return float(self.meta["return_max"])
 
     def sample(self, n: int, context: int, rng: np.random.Generator) -> dict:
@@ -549,7 +581,7 @@ class Dataset:
         }
 
 
-def remake(path: Path, meta: dict | None = None) -> str:
+def remake_hint(path: Path, meta: dict | None = None) -> str:
     """How to replace a bad dataset folder: from the authors' files again if it was imported (an
     input to find, not a file to delete), else by collecting it again."""
     root, how = path.parent.parent, (meta or {}).get("collector")
@@ -574,14 +606,14 @@ def load_dataset(path, verify: bool = True) -> Dataset:
         meta = json.loads((path / "meta.json").read_text())
         spec = task_spec(meta["task"])
     except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
-        raise UserError(f"{path / 'meta.json'}: corrupt ({e}); {remake(path)}")
+        raise UserError(f"{path / 'meta.json'}: corrupt ({e}); {remake_hint(path)}")
     arrays = {}
     for name, dtype in ARRAYS.items():
         f = path / f"{name}.npy"
         try:
             arrays[name] = np.load(f, mmap_mode="r")
         except (OSError, ValueError, EOFError) as e:
-            raise UserError(f"{f}: unreadable or truncated ({e}); {remake(path, meta)}")
+            raise UserError(f"{f}: unreadable or truncated ({e}); {remake_hint(path, meta)}")
         if arrays[name].dtype != dtype:
             raise UserError(f"{f}: dtype {arrays[name].dtype}, expected {np.dtype(dtype).name}")
     n = len(arrays["rewards"])
@@ -600,7 +632,7 @@ def load_dataset(path, verify: bool = True) -> Dataset:
             f = path / f"{name}.npy"
             if meta.get("sha256", {}).get(f.name) != sha256(f):
                 raise UserError(f"{f}: sha256 does not match meta.json (the file changed or is "
-                                f"corrupt); {remake(path, meta)}")
+                                f"corrupt); {remake_hint(path, meta)}")
         chunk = 1 << 20
         for name in ("observations", "actions", "rewards"):
             for i in range(0, n, chunk):
@@ -615,14 +647,14 @@ def load_dataset(path, verify: bool = True) -> Dataset:
 def normalized_score(task: str, score: float) -> float:
     """DMControl's data-normalized score with the paper's constants (appendix 'Environments'):
     (score - random) / (authors' data mean - random), the same for every dataset."""
-    random, data_mean = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))]
+    random, data_mean = DMC_RANDOM_AND_DATA_MEAN[paper_name(canonical_task(task))]
     return (score - random) / (data_mean - random)
 
 
 def own_data_score(task: str, score: float, meta: dict) -> float | None:
     """The same with our dataset's mean return in place of the authors': how close the model comes
     to the data it imitates (None where that mean is no better than random: no scale)."""
-    random = DMC_RANDOM_AND_DATA_MEAN[base_name(canonical_task(task))][0]
+    random = DMC_RANDOM_AND_DATA_MEAN[paper_name(canonical_task(task))][0]
     data_mean = meta["return_mean"]
     return (score - random) / (data_mean - random) if data_mean > random else None
 
@@ -631,37 +663,43 @@ def own_data_score(task: str, score: float, meta: dict) -> float | None:
 # Collectors. Each returns the arrays of the dataset format and the settings meta.json records.
 
 def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | None = None) -> dict:
-    """Run `episodes` full episodes of `policy(obs, episode) -> action` and record every transition
-    (s_t, a_t, r_t). Observations are stored raw (unpadded), as the dataset format asks."""
+    """Run `episodes` full episodes of `policy(obs, episode, success) -> action` (success: the flag
+    of the step before) and record every transition (s_t, a_t, r_t). Observations are stored raw
+    (unpadded), as the dataset format asks; Meta-World's success at the last step and at any step
+    come back beside them."""
     env, spec = make_env(task, seed), task_spec(task)
     T = spec.max_steps
     obs_buf = np.zeros((episodes * T, spec.obs_dim), np.float32)
     act_buf = np.zeros((episodes * T, spec.act_dim), np.float32)
     rew_buf = np.zeros(episodes * T, np.float32)
-    ends, successes, n, index = [], [], 0, spec.index
+    ends, last, anywhere, n, index = [], [], [], 0, spec.index
     for ep in range(episodes):
         obs, _ = env.reset()
-        success, done = False, False
+        success, ever, done = False, False, False
         while not done:
-            a = np.clip(policy(obs, ep), -1.0, 1.0)
+            a = np.clip(policy(obs, ep, success), -1.0, 1.0)
             obs_buf[n], act_buf[n] = obs[index], a
             obs, rew_buf[n], term, trunc, info = env.step(a)
-            success |= info.get("success", False)
+            success = bool(info.get("success", False))
+            ever |= success
             done, n = term or trunc, n + 1
         ends.append(n)
-        successes.append(success)
+        last.append(success)
+        anywhere.append(ever)
         if progress:
             progress.update(n)
     out = {"observations": obs_buf[:n], "actions": act_buf[:n], "rewards": rew_buf[:n],
            "episode_ends": np.array(ends, np.int64)}
     if spec.domain == "metaworld":
-        out["success_rate"] = float(np.mean(successes))
+        out["success_rate"] = float(np.mean(last))        # the paper's metric: the last step
+        out["success_rate_any"] = float(np.mean(anywhere))
     return out
 
 
 def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[dict, dict]:
     rng, act_dim = np.random.default_rng(seed), task_spec(task).act_dim
-    data = rollout(task, episodes, seed, lambda obs, ep: rng.uniform(-1, 1, act_dim), progress)
+    data = rollout(task, episodes, seed, lambda obs, ep, success: rng.uniform(-1, 1, act_dim),
+                   progress)
     return data, {"collector": "random"}
 
 
@@ -675,30 +713,55 @@ def noise_schedule(episodes: int, start: float, end: float, frac: float) -> np.n
     return np.interp(np.arange(episodes), [0, max(fall - 1, 1e-9)], [start, end])
 
 
+class HoldingExpert:
+    """Meta-World's scripted expert, ending its episodes in the success region as a competent
+    demonstrator does. The scripted policies never stop: after succeeding they push on (door-open
+    drives on toward the handle, handle-press presses the handle past its target) and leave the
+    region before the last step, where the paper's metric reads success. Here, once the success flag
+    reads true, a PD control holds the hand where it was (gain HOLD_GAINS, damping by the hand's
+    velocity: the mocap that drives the hand runs ahead of it) with that step's gripper effort;
+    when success is lost the expert takes over again. hold=False: the plain expert."""
+
+    def __init__(self, name: str, hold: bool = True):
+        import warnings
+        from metaworld.policies import ENV_POLICY_MAP
+        warnings.filterwarnings("ignore", message="Constant.*may be too high")   # their gains
+        self.expert, self.hold, self.at, self.grip = ENV_POLICY_MAP[name](), hold, None, 0.0
+
+    def act(self, obs: np.ndarray, success: bool) -> np.ndarray:
+        a = self.expert.get_action(obs[:39].astype(np.float64))
+        if not (self.hold and success):
+            self.at = None
+            return a
+        hand, before = obs[:3], obs[18:21]   # the observation holds the previous frame's too
+        if self.at is None:
+            self.at, self.grip = hand.copy(), a[3]
+        kp, kd = HOLD_GAINS
+        return np.append(np.clip(kp * (self.at - hand) - kd * (hand - before), -1, 1), self.grip)
+
+
+HOLD_GAINS = (25.0, 100.0)   # the experts' own position gain; damping: 1 action unit per cm/step
+
+
 def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0,
-                     noise_end: float = 0.0, noise_frac: float = 0.25,
-                     progress=None) -> tuple[dict, dict]:
-    """Meta-World's scripted expert, epsilon-random under `noise_schedule`: with the episode's rate
-    a step takes a uniform random action."""
+                     noise_end: float = 0.0, noise_frac: float = 0.25, progress=None,
+                     hold: bool = True) -> tuple[dict, dict]:
+    """Meta-World's scripted expert (holding success, see HoldingExpert), epsilon-random under
+    `noise_schedule`: with the episode's rate a step takes a uniform random action."""
     spec = task_spec(task)
     if spec.domain != "metaworld":
         raise UserError(f"--policy scripted has experts for Meta-World only, not {task}; "
                         "use expert, sac or random")
-    import warnings
-    from metaworld.policies import ENV_POLICY_MAP
-    # metaworld's experts warn about their own gains
-    warnings.filterwarnings("ignore", message="Constant.*may be too high")
-    expert, rng = ENV_POLICY_MAP[spec.name](), np.random.default_rng(seed)
+    expert, rng = HoldingExpert(spec.name, hold), np.random.default_rng(seed)
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
-    def policy(obs, ep):
-        if rng.random() < eps[ep]:
-            return rng.uniform(-1, 1, spec.act_dim)
-        return expert.get_action(obs[: spec.obs_dim].astype(np.float64))
+    def policy(obs, ep, success):
+        a = expert.act(obs, success)   # (every step: the expert keeps its state)
+        return rng.uniform(-1, 1, spec.act_dim) if rng.random() < eps[ep] else a
 
     data = rollout(task, episodes, seed, policy, progress)
-    return data, {"collector": "scripted", "noise_start": noise_start, "noise_end": noise_end,
-                  "noise_frac": noise_frac}
+    return data, {"collector": "scripted", "hold": hold, "noise_start": noise_start,
+                  "noise_end": noise_end, "noise_frac": noise_frac}
 
 
 def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0,
@@ -706,32 +769,29 @@ def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0
                    root: Path | None = None) -> tuple[dict, dict]:
     """A shipped DMControl expert (see `train_expert`) under the same schedule; its competent
     steps sample the SAC policy, as the actions in a replay buffer are."""
-    spec = task_spec(task)
-    expert, rng = Expert(task, root or EXPERTS), np.random.default_rng(seed)
+    spec, root = task_spec(task), root or EXPERTS
+    expert, rng = Expert(task, root), np.random.default_rng(seed)
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
-    def policy(obs, ep):
+    def policy(obs, ep, success):
         if rng.random() < eps[ep]:
             return rng.uniform(-1, 1, spec.act_dim)
         return expert.act(obs[spec.index], rng)
 
     data = rollout(task, episodes, seed, policy, progress)
-    return data, {"collector": "expert", "expert_sha256": sha256(expert_path(task, root or EXPERTS)),
+    return data, {"collector": "expert", "expert_sha256": sha256(expert_path(task, root)),
                   "noise_start": noise_start, "noise_end": noise_end, "noise_frac": noise_frac}
 
 
 # --------------------------------------------------------------------------------------------------
 # SAC's replay buffer as a dataset (`--policy sac`, the paper's collector)
 
-# `--preset` of `--policy sac`: the paper's networks and budgets, and a budget for a 2-core CPU
-# (the 1024-wide DMControl networks run ~19 updates/s there, ~15 h per 1M-step task; 256 wide
-# ~160/s).
+# `--preset` of `--policy sac`: the paper's networks and budgets, and budgets for a CPU
 SAC_PRESETS = {
     "paper": {"metaworld": dict(hidden=256, steps=2_000_000),
               "dmcontrol": dict(hidden=1024, steps=1_000_000)},
-    # ~8 min per DMControl task on one core (~100 updates/s): the data spans random to a
-    # half-trained expert, clearly above random on most tasks (25K steps was not: walker-run's data
-    # mean 29, random 23); 100K steps (~23 min) gives 860 on cartpole-swingup
+    # a replay buffer from random to a half-trained agent (the default DMControl data of `small` is
+    # the shipped experts' instead: `--policy expert`)
     "small": {"metaworld": dict(hidden=256, steps=100_000),
               "dmcontrol": dict(hidden=256, steps=50_000)},
     # seconds: for tests and `reproduce.sh tiny`, where SAC only has to run, not to learn
@@ -805,7 +865,7 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
     OUT/<domain>/.<task>.partial/, so a killed run resumes there. `eval_every` 0: no evaluations."""
     spec = task_spec(task)
     p = SAC_PRESETS[preset][spec.domain]
-    make_cfg = SACConfig.metaworld if spec.domain == "metaworld" else SACConfig.dmcontrol
+    make_cfg = SACConfig if spec.domain == "metaworld" else SACConfig.dmcontrol
     cfg = make_cfg(hidden=p["hidden"], compile=compile,
                    bf16=bf16 and bf16_available(torch.device("cpu")))
     steps = p["steps"] if steps is None else steps
@@ -821,7 +881,7 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
 
     prog, t0 = Progress(steps, label), time.time()
     start = state["step"] if state else 0
-    res = sac_collect(RawObs(make_env(task, seed)), steps, cfg, seed,
+    res = sac.train(RawObs(make_env(task, seed)), steps, cfg, seed,
                       progress=lambda t, s: prog.update(t, f"episode return {s['return']:.1f}"),
                       eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
                       eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
@@ -831,7 +891,8 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
     updates = phases * cfg.gradient_steps
     data = {k: res[k] for k in ("observations", "actions", "rewards", "episode_ends")}
     if spec.domain == "metaworld":
-        data["success_rate"] = float(res["episode_successes"].mean())
+        data["success_rate"] = float(res["episode_last_successes"].mean())
+        data["success_rate_any"] = float(res["episode_successes"].mean())
     info = {"collector": "sac", "preset": preset, "steps": steps, "sac": asdict(cfg),
             "eval_curve": res["curve"], "updates": updates,
             "updates_per_s_incl_env": round(updates / wall, 1)}
@@ -897,7 +958,7 @@ class Expert:
         x = torch.as_tensor(np.asarray(obs, np.float32))[None]
         noise = None if rng is None else torch.from_numpy(
             rng.standard_normal((1, self.actor["out_w"].shape[-1] // 2)).astype(np.float32))
-        return sac_policy(self.actor, x, self.cfg, noise)[0][0].numpy()
+        return sac.policy(self.actor, x, self.cfg, noise)[0][0].numpy()
 
 
 def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every: int = 5_000,
@@ -936,7 +997,7 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
         partial.mkdir(parents=True, exist_ok=True)
         atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
 
-    res = sac_collect(RawObs(make_env(task, seed)), max_steps, cfg, seed,
+    res = sac.train(RawObs(make_env(task, seed)), max_steps, cfg, seed,
                       progress=lambda t, s: prog.update(
                           t, f"return {s['return']:.0f}, best eval {best['return']:.0f} "
                              f"(target {target:.0f})"),
@@ -1062,22 +1123,22 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
 def summary_table(out: Path, tasks: list[str]) -> str:
     """A Markdown table of the datasets' statistics (from meta.json), with the paper's random-policy
     return and the score normalized by the paper's constants for DMControl."""
-    rows = ["| task | episodes | transitions | return mean | return max | success rate | "
-            "paper random return | normalized (paper constants) |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| task | episodes | transitions | return mean | return max | success (last step) | "
+            "success (any step) | paper random return | paper data mean | normalized (paper "
+            "constants) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         spec = task_spec(t)
         p = Path(out) / spec.domain / spec.name / "meta.json"
         if not p.exists():
             continue
         m = json.loads(p.read_text())
-        sr = f"{m['success_rate']:.2f}" if "success_rate" in m else "-"
-        rnd, ns = "-", "-"
+        sr, sa = (f"{m[k]:.2f}" if k in m else "-" for k in ("success_rate", "success_rate_any"))
+        rnd = mean = ns = "-"
         if spec.domain == "dmcontrol":
-            rnd = f"{DMC_RANDOM_AND_DATA_MEAN[t][0]:.1f}"
+            rnd, mean = (f"{x:.1f}" for x in DMC_RANDOM_AND_DATA_MEAN[t])
             ns = f"{normalized_score(t, m['return_mean']):.2f}"
         rows.append(f"| {t} | {m['episodes']} | {m['transitions']} | {m['return_mean']:.1f} | "
-                    f"{m['return_max']:.1f} | {sr} | {rnd} | {ns} |")
+                    f"{m['return_max']:.1f} | {sr} | {sa} | {rnd} | {mean} | {ns} |")
     return "\n".join(rows)
 
 
@@ -1147,6 +1208,9 @@ def make_parser() -> ArgumentParser:
                    help="scripted, expert: random-action rate of the first episode")
     p.add_argument("--noise-end", type=float, default=0.0,
                    help="scripted, expert: random-action rate after the fall")
+    p.add_argument("--hold", action=argparse.BooleanOptionalAction, default=True,
+                   help="scripted: hold the success region once reached (see HoldingExpert; "
+                   "--no-hold: Meta-World's plain experts, which push on past it)")
     p.add_argument("--noise-frac", type=float, default=0.25,
                    help="scripted, expert: fraction of the episodes over which the rate falls "
                    "(1: all)")
@@ -1232,13 +1296,14 @@ def main(argv=None):
             if policy == "random":
                 data, info = collect_random(task, episodes, args.seed, prog)
             elif policy == "scripted":
-                data, info = collect_scripted(task, episodes, args.seed, *noise, prog)
+                data, info = collect_scripted(task, episodes, args.seed, *noise, prog, args.hold)
             else:
                 data, info = collect_expert(task, episodes, args.seed, *noise, prog,
                                             Path(args.experts))
         info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
-        if "success_rate" in data:
-            info["success_rate"] = data.pop("success_rate")
+        for key in ("success_rate", "success_rate_any"):   # Meta-World: last step, any step
+            if key in data:
+                info[key] = data.pop(key)
         write_dataset(out, task, data, info)
         # the dataset is complete: SAC's resume state has served
         shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)

@@ -26,6 +26,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -82,17 +83,14 @@ class ContinualConfig:
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
                  identity_steps=20),
-    # ~20 min per method on CW10 on one CPU core (~12 updates/s at batch 64; each evaluation of the
-    # whole sequence ~25 s): 0.25% of the paper's samples per task, so 20x its learning rates. L2M
-    # on hammer after 1000 updates: 0.2 success at 10x, 0.5 at 30x (single-task FT: 0.8 at 10x,
-    # 0.2 at 30x); 20x lies between, unmeasured
+    # 0.25% of the paper's samples per task (1000 x 64 against 100K x 256): 20x its learning rates
     "small": dict(steps=1000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
                   identity_steps=1000, lr_scale=20.0),
     "paper": dict(),
 }
 
 
-class Anchor(nn.Module):
+class EWC(nn.Module):
     """EWC (Kirkpatrick et al. 2017) and L2 as a method: its aux loss is the penalty
     lambda * sum_i F_i (theta_i - theta*_i)^2 over the trainable parameters, theta* the parameters
     after the previous task. EWC's F is the diagonal Fisher of the previous task (the mean squared
@@ -158,7 +156,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
     if method in ("ft", "ft-head", "ft-last+head", "ewc", "l2"):
         finetune.freeze("ft" if method in ("ewc", "l2") else method, net)
         if method in ("ewc", "l2"):
-            net.anchor = Anchor(net, cfg.ewc_lambda, fisher=method == "ewc")
+            net.anchor = EWC(net, cfg.ewc_lambda, fisher=method == "ewc")
             return net.anchor
         return None
     net.requires_grad_(False)
@@ -179,7 +177,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
     return net.peft
 
 
-def among_identity(pool):
+def identity_keys_only(pool):
     """The pool as a method that selects among its identity keys only: training them on the
     pre-training data teaches them where its states lie (section 3.3)."""
     return lambda model, batch, task: pool(model, batch, task, among="identity")
@@ -195,7 +193,86 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's
     dict. A finished run of the same settings is returned as it is; a killed one resumes."""
     t0 = time.time()
-    # 1) inputs: the sequence's datasets, the base model, the pre-training data if needed
+    s = setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, preset)
+    if s.finished is not None:
+        return s.finished
+    net, learner, results = s.net, s.learner, {"method": method, "tasks": tasks, "lr": s.lr}
+    if eval_pretrain:   # the base model on its own tasks, before any fine-tuning
+        results["pretrain_before"] = pretrain_before(net, s, cfg, out)["aggregate"]
+    if s.identity:      # task-agnostic retention (section 3.3): identity keys first
+        train_identity_keys(net, learner, s, cfg, out / "00-identity-keys")
+    # The continual loop (section 2.2): train on task i, evaluate every task of the sequence (row i
+    # of the performance matrix), end the task (the pool's counts, EWC's Fisher), keep the state.
+    matrix, t_seq, trained = [], time.time(), 0
+    for i, task in enumerate(tasks):
+        sub = out / f"{i + 1:02d}-{task}"
+        if not (sub / "done.json").exists():
+            loop = finetune.loop_config(cfg, s.lr, cfg.steps)
+            ev = pretrain.train(net, learner, {task: s.datasets[task]}, loop, sub,
+                                eval_tasks=tasks, eval_targets=s.datasets,
+                                resume=(sub / "ckpt.pt").exists())
+            end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
+            save_state(net, sub / "state.pt")
+            row = [collect.task_score(t, ev["tasks"][t]) for t in tasks]
+            collect.write_json(sub / "done.json", {"row": row, "eval": ev})
+            trained += 1
+        elif i + 1 == len(tasks) or not (out / f"{i + 2:02d}-{tasks[i + 1]}").joinpath(
+                "done.json").exists():
+            load_state(net, sub)   # the last finished task: model, pool and anchor continue here
+        matrix.append(collect.read_json(sub / "done.json")["row"])
+        left = len(tasks) - i - 1
+        eta = (time.time() - t_seq) / trained * left if trained and left else None
+        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
+              + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
+              file=sys.stderr)
+    # The paper's metrics: the final average and forgetting; the pre-training tasks after
+    m = np.array(matrix, float)
+    last = collect.read_json(out / f"{len(tasks):02d}-{tasks[-1]}" / "done.json")["eval"]
+    results.update(matrix=matrix, final=float(m[-1].mean()),
+                   forgetting=dict(zip(tasks, forgetting(m).tolist())),
+                   mean_forgetting=float(forgetting(m).mean()),
+                   mean_return=last["aggregate"]["mean_return"], trainable_params=s.trainable,
+                   trainable_fraction=s.trainable / s.total)
+    if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
+        ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
+                               cfg.seed + 20_000, s.device, s.bf16,
+                               method=None if method == "l2m-oracle" else learner,
+                               label="pre-training tasks, after")
+        results["pretrain_after"] = ev["aggregate"]
+        collect.write_json(out / "pretrain_after.json", ev)
+    results["wall_s"] = round(time.time() - t0, 1)
+    collect.write_json(out / "results.json", results)
+    return results
+
+
+def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> None:
+    """What a method does when a task ends: the pools count their selections into eq. 3's penalty,
+    EWC computes this task's Fisher and moves its anchor."""
+    if hasattr(learner, "freeze_counts"):
+        learner.freeze_counts()
+    if isinstance(learner, EWC):
+        learner.consolidate(net, dataset, cfg.fisher_batches, cfg.batch_size, device, seed=seed)
+
+
+class Setup(NamedTuple):
+    datasets: dict
+    net: M.MDDT
+    learner: object        # the method for pretrain.train (None for ft, ft-head, ft-last+head)
+    lr: float              # the learning rate the run trains with
+    identity: int          # identity keys (L2M with --identity-keys)
+    pre_tasks: list
+    pre_data: dict
+    record: dict
+    device: str
+    bf16: bool
+    trainable: int
+    total: int
+    finished: dict | None  # results.json of the same finished run, else None
+
+
+def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, preset) -> Setup:
+    """The inputs (datasets, base model, pre-training data if needed), the run's identity (reuse a
+    finished run of it, continue a killed one, refuse any other), the method attached."""
     datasets = pretrain.load_datasets(tasks, data, preset=preset)
     net = pretrain.load_pretrained(pretrained)
     for t in tasks:
@@ -204,99 +281,66 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     pre_tasks = (collect.read_checkpoint(pretrained)["config"]["tasks"]
                  if eval_pretrain or identity else [])
     pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
-    # 2) the run's identity: reuse a finished run of it, continue a killed one, refuse any other
+    lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
     record = {"stage": "continual", "method": method, "tasks": tasks,
               "settings": dataclasses.asdict(cfg), "changed": changed or {},
               "pretrained": {"path": str(pretrained), "sha256": collect.sha256(pretrained)},
               "data": finetune.data_fingerprint({**datasets, **(pre_data if identity else {})})}
-    if finetune.finished(out, record):
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    bf16 = cfg.bf16 and collect.bf16_available(torch.device(device))
+    finished = None
+    if finetune.check_run_folder(out, record):
         done = collect.read_json(out / "results.json")
         if not eval_pretrain or "pretrain_after" in done:
             print(f"{method}: complete in {out}, skipped", file=sys.stderr)
-            return done
-    torch.manual_seed(cfg.seed)  # the pool's keys and modulators: the same seed, the same run
-    learner = prepare(method, net, cfg, tasks, identity)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    bf16 = cfg.bf16 and collect.bf16_available(torch.device(device))
-    out.mkdir(parents=True, exist_ok=True)
-    # "bf16": what the run computes in (the flag asks; without AMX a CPU runs fp32)
-    collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain, "bf16": bf16,
-                                             "model": dataclasses.asdict(net.cfg)})
-    results = {"method": method, "tasks": tasks}
-    # the base model on its own pre-training tasks, before any fine-tuning: the same for every
-    # method, so it is scored once per checkpoint and setting, beside the methods' folders
-    if eval_pretrain:
-        key = dict(pretrained_sha256=record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
-                   seed=cfg.seed, bf16=bf16)
-        path = out.parent / "pretrain_before.json"
-        if not path.exists() or collect.read_json(path).get("key") != key:
-            ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes,
-                                   cfg.seed + 20_000, device, bf16,
-                                   label="pre-training tasks, before")
-            collect.write_json(path, dict(ev, key=key))
-        results["pretrain_before"] = collect.read_json(path)["aggregate"]
-    lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
-    trainable, total = M.trainable_params(net)
-    print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters train, "
-          f"lr {lr:g} -> {out}", file=sys.stderr)
-    # 3) task-agnostic retention: the identity keys learn where the pre-training states lie
-    if identity:
-        sub = out / "00-identity-keys"
-        if not (sub / "state.pt").exists():
-            loop = finetune.loop_config(cfg, lr, cfg.identity_steps or cfg.steps, evaluate=False)
-            pretrain.train(net, among_identity(learner), pre_data, loop, sub,
-                           resume=(sub / "ckpt.pt").exists())
-            save_state(net, sub / "state.pt")
-        net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-    # 4) the sequence: train on task i, evaluate every task,
-    # end the task (counts, Fisher), keep state
-    matrix, t_seq, trained = [], time.time(), 0
-    for i, task in enumerate(tasks):
-        sub = out / f"{i + 1:02d}-{task}"
-        if not (sub / "done.json").exists():
-            loop = finetune.loop_config(cfg, lr, cfg.steps)
-            ev = pretrain.train(net, learner, {task: datasets[task]}, loop, sub, eval_tasks=tasks,
-                                eval_targets=datasets, resume=(sub / "ckpt.pt").exists())
-            if hasattr(learner, "freeze_counts"):  # eq. 3 penalises this task's keys from now on
-                learner.freeze_counts()
-            if isinstance(learner, Anchor):
-                learner.consolidate(net, datasets[task], cfg.fisher_batches, cfg.batch_size, device,
-                                    seed=cfg.seed * 1000 + i)
-            save_state(net, sub / "state.pt")
-            row = [collect.task_score(t, ev["tasks"][t]) for t in tasks]
-            collect.write_json(sub / "done.json", {"row": row, "eval": ev})
-            trained += 1
-        elif (i == len(tasks) - 1
-              or not (out / f"{i + 2:02d}-{tasks[i + 1]}" / "done.json").exists()):
-            # the last finished task: the model, pool and anchor continue from its state
-            if not (sub / "state.pt").exists():
-                raise collect.UserError(f"{sub}: done.json without state.pt (a run copied without "
-                                        f"its .pt files) cannot continue; remove {out} to rerun it")
-            net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-        matrix.append(collect.read_json(sub / "done.json")["row"])
-        left = len(tasks) - i - 1
-        eta = (time.time() - t_seq) / trained * left if trained and left else None
-        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
-              + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
-              file=sys.stderr)
-    # 5) the paper's metrics: final average, forgetting; the pre-training tasks after
-    m = np.array(matrix, float)
-    last = collect.read_json(out / f"{len(tasks):02d}-{tasks[-1]}" / "done.json")["eval"]
-    results.update(matrix=matrix, final=float(m[-1].mean()),
-                   forgetting=dict(zip(tasks, forgetting(m).tolist())),
-                   mean_forgetting=float(forgetting(m).mean()),
-                   mean_return=last["aggregate"]["mean_return"], trainable_params=trainable,
-                   trainable_fraction=trainable / total)
-    if eval_pretrain:  # L2M-oracle has no modulator for these tasks: the base model scores them
-        ev = pretrain.evaluate(net.to(device), pre_tasks, pre_data, cfg.eval_episodes,
-                               cfg.seed + 20_000, device, bf16,
-                               method=None if method == "l2m-oracle" else learner,
-                               label="pre-training tasks, after")
-        results["pretrain_after"] = ev["aggregate"]
-        collect.write_json(out / "pretrain_after.json", ev)
-    results["wall_s"] = round(time.time() - t0, 1)
-    collect.write_json(out / "results.json", results)
-    return results
+            finished = done
+    learner, trainable, total = None, 0, 0
+    if finished is None:
+        torch.manual_seed(cfg.seed)   # the pool's keys and modulators: the same seed, the same run
+        learner = prepare(method, net, cfg, tasks, identity)
+        out.mkdir(parents=True, exist_ok=True)
+        # "bf16": what the run computes in (the flag asks; without AMX a CPU runs fp32); "lr": the
+        # learning rate it trains with (the method's default x --lr-scale, or --lr)
+        collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
+                                                 "bf16": bf16, "lr": lr,
+                                                 "model": dataclasses.asdict(net.cfg)})
+        trainable, total = M.trainable_params(net)
+        print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters "
+              f"train, lr {lr:g} -> {out}", file=sys.stderr)
+    return Setup(datasets, net, learner, lr, identity, pre_tasks, pre_data, record, device, bf16,
+                 trainable, total, finished)
+
+
+def pretrain_before(net, s: Setup, cfg: ContinualConfig, out: Path) -> dict:
+    """The base model on its own pre-training tasks: the same for every method, so it is scored
+    once per checkpoint and setting, beside the methods' folders."""
+    key = dict(pretrained_sha256=s.record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
+               seed=cfg.seed, bf16=s.bf16)
+    path = out.parent / "pretrain_before.json"
+    if not path.exists() or collect.read_json(path).get("key") != key:
+        ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
+                               cfg.seed + 20_000, s.device, s.bf16,
+                               label="pre-training tasks, before")
+        collect.write_json(path, dict(ev, key=key))
+    return collect.read_json(path)
+
+
+def train_identity_keys(net, learner, s: Setup, cfg: ContinualConfig, sub: Path) -> None:
+    """The identity keys learn where the pre-training states lie (only the key loss reaches
+    them)."""
+    if not (sub / "state.pt").exists():
+        loop = finetune.loop_config(cfg, s.lr, cfg.identity_steps or cfg.steps, evaluate=False)
+        pretrain.train(net, identity_keys_only(learner), s.pre_data, loop, sub,
+                       resume=(sub / "ckpt.pt").exists())
+        save_state(net, sub / "state.pt")
+    net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
+
+
+def load_state(net, sub: Path) -> None:
+    if not (sub / "state.pt").exists():
+        raise collect.UserError(f"{sub}: done.json without state.pt (a run copied without its .pt "
+                                f"files) cannot continue; remove {sub.parent} to rerun it")
+    net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
 
 
 def main(argv=None):

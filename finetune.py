@@ -73,10 +73,7 @@ class FinetuneConfig:
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
-    # ~3 min per task and method on one CPU core (~12 updates/s at batch 64, the small model): 0.5%
-    # of the paper's samples, so 10x its learning rates. On hammer (10 episodes): FT 0.8 success
-    # after 500 updates, LoRA (the authors' small init) 0.2 after 1000 and 0.8 after 2000; at 30x
-    # FT fell to 0.2 after 1000
+    # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256): 10x its learning rates
     "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0),
     "paper": dict(),
 }
@@ -109,7 +106,7 @@ def data_fingerprint(datasets: dict) -> dict:
             for t, d in datasets.items()}
 
 
-def finished(out: Path, record: dict) -> bool:
+def check_run_folder(out: Path, record: dict) -> bool:
     """Whether `out` holds the finished run of `record`. A run folder is reused only for the same
     stage, method, tasks, settings, datasets and base checkpoint (sha256); any other is refused in
     one line naming what differs, never silently returned or overwritten."""
@@ -241,7 +238,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
               "settings": dataclasses.asdict(cfg), "changed": changed or {},
               "pretrained": {"path": str(pretrained), "sha256": base_sha},
               "data": data_fingerprint(datasets)}
-    if finished(out, record):
+    if check_run_folder(out, record):
         print(f"{method} {','.join(tasks)}: complete in {out}, skipped", file=sys.stderr)
         return collect.read_json(out / "results.json")
     # 3) train, then what finished: the trained parameters, results.json last

@@ -68,8 +68,7 @@ class Config:
 
 # The MDDT's values, for code that only handles it; any config: cfg.tokens_per_step, cfg.slots.
 TOKENS_PER_STEP = Config().tokens_per_step  # 9
-QUERY_SLOTS = Config().slots
-TOKEN_TYPES = list(QUERY_SLOTS)  # state, rtg, action, reward: the (IA)3 embedding vectors' order
+TOKEN_TYPES = list(Config().slots)  # state, rtg, action, reward: the (IA)3 embedding vectors' order
 
 # The paper's four sizes (appendix 'Pre-training', table of MDDT variants) and small ones for CPUs.
 SIZES = {
@@ -88,16 +87,12 @@ def config_for(size, **overrides):
     return Config(**{**SIZES[size], **overrides})
 
 
-class Linear(nn.Linear):
-    """nn.Linear with a per-sample hook, the one mechanism every weight-modulating method uses.
-
-    `mod` maps this layer's name (e.g. 'blocks.0.attn.q') to a callable m(layer, x) -> y that
-    replaces this layer's forward: it computes the frozen map as F.linear(x, layer.weight,
-    layer.bias) and changes its input or output (LoRA eq. 1, (IA)3, adapters). Tensors inside m may
-    carry a leading batch dim, so every sample of a batch can be modulated differently in one pass
-    (the L2M pool, section 2.2). One more key, 'embed', is no layer: (IA)3's factors on the
-    embedded tokens, (4, d) or per sample (B, 1, 4, d), one per TOKEN_TYPES (MDDT.embed).
-    """
+class ModulatedLinear(nn.Linear):
+    """nn.Linear with a per-sample hook, the one mechanism every weight-modulating method uses:
+    `mod[self.name]`, if present, is a callable m(layer, x) -> y that replaces the forward (LoRA
+    eq. 1, (IA)3, adapters); its tensors may carry a leading batch dim, so each sample of a batch
+    can be modulated differently (the L2M pool, section 2.2). mod['embed'] is (IA)3's scaling of
+    the embedded tokens (MDDT.embed)."""
     name = ""  # set by MDDT.__init__
 
     def forward(self, x, mod=None):
@@ -133,8 +128,8 @@ class Attention(nn.Module):
         super().__init__()
         d, b = cfg.n_embd, cfg.bias
         # separate q/k/v (not one c_attn) so LoRA on query and value only wraps exactly those
-        self.q, self.k, self.v = Linear(d, d, b), Linear(d, d, b), Linear(d, d, b)
-        self.proj = Linear(d, d, b)
+        self.q, self.k, self.v = (ModulatedLinear(d, d, b) for _ in range(3))
+        self.proj = ModulatedLinear(d, d, b)
         self.n_head, self.dropout = cfg.n_head, cfg.dropout
         self.resid_drop = Dropout(cfg.dropout)
 
@@ -175,8 +170,8 @@ class Attention(nn.Module):
 class MLP(nn.Module):
     def __init__(self, cfg):
         super().__init__()
-        self.fc = Linear(cfg.n_embd, 4 * cfg.n_embd, cfg.bias)
-        self.proj = Linear(4 * cfg.n_embd, cfg.n_embd, cfg.bias)
+        self.fc = ModulatedLinear(cfg.n_embd, 4 * cfg.n_embd, cfg.bias)
+        self.proj = ModulatedLinear(4 * cfg.n_embd, cfg.n_embd, cfg.bias)
         self.drop = Dropout(cfg.dropout)
 
     def forward(self, x, mod=None):
@@ -235,7 +230,7 @@ class MDDT(nn.Module):
         # the TOKEN_TYPES index of each place in a timestep: (IA)3's embedding factors
         self.slot_type = [i for i, places in enumerate(cfg.slots.values()) for _ in places]
         for name, m in self.named_modules():
-            if isinstance(m, Linear):
+            if isinstance(m, ModulatedLinear):
                 m.name = name  # the key of this layer in `mod`
         self.apply(self._init_weights)
         for name, p in self.named_parameters():  # GPT-2: residual projections by 1/sqrt(2 n_layer)
@@ -261,7 +256,7 @@ class MDDT(nn.Module):
     def embed(self, states, actions, rewards, rtg, timesteps, act_mask, time=True, mod=None):
         """Inputs as in forward -> (B, T * tokens_per_step, d) token embeddings after the embedding
         LayerNorm, each token type at cfg.slots (the L2M query mean-pools the state tokens,
-        section 2.2). time=False leaves out the timestep embedding; mod['embed']: see Linear."""
+        section 2.2). time=False leaves out the timestep embedding; mod['embed']: see ModulatedLinear."""
         B, T, _ = states.shape
         a = self.embed_actions(actions, act_mask[:, None, :].expand(B, T, -1))  # (B, T, 6 or 1, d)
         s = self.state_emb((states - self.state_mean) / self.state_std)[:, :, None]
@@ -315,7 +310,7 @@ class MDDT(nn.Module):
         bool, True for the task's real action dims. T <= context.
         Hooks: prompt (B, P, d) tokens prepended to the input (prompt-tuning); prefix: list over
         layers of (k, v) each (B, n_head, P, head_dim) or None (prefix-tuning, P-tuning v2); mod:
-        see Linear. Returns logits (B, T, 6, n_bins) ('mse': actions (B, T, 6)); with
+        see ModulatedLinear. Returns logits (B, T, 6, n_bins) ('mse': actions (B, T, 6)); with
         return_hidden also the n_layer + 1 hidden states (embedding output, then each block)
         (B, T * tokens_per_step, d), prompt removed.
         """
@@ -487,30 +482,19 @@ def scale_input(s):  # (IA)3 on the MLP's inner activation = the input of mlp.pr
 class LoRA(nn.Module):
     """LoRA (Hu et al. 2021, eq. 1) of rank r on `targets` in every block, scaled by alpha / r.
 
-    Holds n sets of matrices: n = 1 for single-task fine-tuning; the L2M pool keeps one set per
-    key (pooled=True). Default targets: query, value and the MLP (section 2.2). The authors' code
-    modulates the MLP's 'activation' with a 4d x 4d low-rank map on fc's output,
-    h + h A B = x (W + W A B): a rank-r update of fc, the family LoRA on fc gives with r (d + 4d)
-    instead of r (4d + 4d) parameters; we use that.
-
-    B starts at zero (no modulation at the start, section 2.2). A: init='authors' (default)
-    U(-b, b), b = 1 / sqrt(fan_in), as their kaiming_uniform_(a=sqrt(5)) over one flattened
-    tensor: single-task (lora.py, LoRA) an Embedding (n_layer, slots r d), fan_in = slots r d;
-    the pool (l2m.py, L2MLoRA) (size, n_layer, slots, d, r), fan_in = n_layer slots d r, where
-    slots counts d-wide pieces of A over the targets (4 for the MLP's: fc, mlp_proj). 40M, rank 8,
-    q, v, fc: b = 0.0052 single-task, 0.0021 pooled. init='normal': the paper's words ('A normal
-    around zero', section 2.2) at std 1 / sqrt(in), 12-29x the authors' spread at 40M.
+    n sets of matrices: 1 for single-task fine-tuning, one per key in the L2M pool (pooled=True).
+    Default targets: query, value and the MLP (section 2.2). B starts at zero: no modulation at the
+    start (section 2.2). A as the authors' code draws it: U(-b, b), b = 1 / sqrt(fan_in) of one
+    flattened tensor (theirs: (n_layer, slots r d) single-task, (size, n_layer, slots, d, r) in the
+    pool), slots counting d-wide pieces of A over the targets (4 for fc, mlp_proj).
     """
 
-    def __init__(self, cfg, rank=8, alpha=None, targets=("q", "v", "fc"), n=1, init="authors",
-                 pooled=False):
+    def __init__(self, cfg, rank=8, alpha=None, targets=("q", "v", "fc"), n=1, pooled=False):
         super().__init__()
         bad = set(targets) - set(LORA_TARGETS)
         if bad:
             raise ValueError(f"unknown LoRA targets {sorted(bad)}; "
                              f"choose from {', '.join(LORA_TARGETS)}")
-        if init not in ("authors", "normal"):
-            raise ValueError(f"LoRA init must be 'authors' or 'normal', not {init!r}")
         d, self.n_layer = cfg.n_embd, cfg.n_layer
         self.scale = (alpha or 2 * rank) / rank  # the authors': alpha = 2r, rank sweeps keep it
         slots = sum(4 if t in ("fc", "mlp_proj") else 1 for t in targets)
@@ -519,10 +503,7 @@ class LoRA(nn.Module):
         for t in targets:
             fan_in, fan_out = 4 * d if t == "mlp_proj" else d, 4 * d if t == "fc" else d
             A = torch.empty(n, cfg.n_layer, fan_in, rank)
-            if init == "authors":
-                self.A[t] = nn.Parameter(nn.init.uniform_(A, -bound, bound))
-            else:
-                self.A[t] = nn.Parameter(nn.init.normal_(A, 0.0, 1 / math.sqrt(fan_in)))
+            self.A[t] = nn.Parameter(nn.init.uniform_(A, -bound, bound))
             self.B[t] = nn.Parameter(torch.zeros(n, cfg.n_layer, rank, fan_out))
 
     def mod(self, idx=None, keep=None):
@@ -547,15 +528,10 @@ class LoRA(nn.Module):
 
 
 class IA3(nn.Module):
-    """(IA)3 (Liu et al. 2022): learned vectors scaling the keys, the values and the MLP's inner
-    activation (after GELU) of every block and, with `embeds`, the embedded tokens: one vector per
-    token type (TOKEN_TYPES: state, RTG, action, reward; the 6 action tokens share one), on the
-    token embedding plus the timestep embedding, before the embedding LayerNorm. That is the
-    authors' single-task (IA)3 (ia3.py with mod_embeds, on in their ia3.yaml), and the paper's
-    '(IA)3 ... can be applied to every component of the pre-trained model' (appendix 'Methods'):
-    it lets a new task re-weigh how its states, returns and actions enter the frozen trunk. Their
-    L2M-(IA)3 pool (l2m.py, L2MIA3) scales no embeddings, so ModulationPool passes
-    embeds=False. All start at one: the model is unchanged at the start. n sets as in LoRA."""
+    """(IA)3 (Liu et al. 2022): learned vectors, starting at one, scaling the keys, the values and
+    the MLP's inner activation of every block and, with `embeds`, the embedded tokens (one vector
+    per token type, TOKEN_TYPES), as the authors' single-task (IA)3 does; their L2M-(IA)3 pool
+    scales no embeddings (ModulationPool: embeds=False). n sets as in LoRA."""
 
     def __init__(self, cfg, n=1, embeds=True):
         super().__init__()
@@ -668,20 +644,12 @@ class PTuningV2(Prompt):  # Liu et al. 2021: key/value prefixes in every layer
 
 # ---- pools: L2P (Wang et al. 2022) and L2M (section 2.2, appendix 'Continual Fine-Tuning') ------
 class KeyPool(nn.Module):
-    """Learned keys, the query and key selection that the L2P prompt pool and the L2M modulation
-    pool share.
-
-    Query q_t (eq. 2): mean over the last `history` timesteps of the `token` tokens ('state', the
-    paper's; 'rtg', 'action', 'reward' or '+'-joined, e.g. 'state+rtg') of the frozen model at
-    `layer` (0: the embedding layer, i: block i's output; appendix 'Query Representation
-    Ablations'). query_time (layer 0): keep the timestep embedding in the embedded tokens, as the
-    authors' query (True); False routes by what the states show alone, not how far into the
-    episode they are. Keys >= size are 'identity' keys: they mean no modulation (task-agnostic
-    retention, section 3.3).
-    Training loop: add aux['loss'] to the CE and call freeze_counts() at the end of each task; the
-    pool counts its own selections while training, and its train()/eval() switches the count
-    penalty.
-    """
+    """Learned keys and the key-query selection that the L2P prompt pool and the L2M modulation
+    pool share. Query (eq. 2): the mean over the last `history` timesteps of the `token` tokens
+    ('state', or e.g. 'state+rtg') of the frozen model at `layer` (0: the embedding, with the
+    timestep embedding when query_time; i: block i's output). Keys >= size are identity keys: no
+    modulation (section 3.3). The training loop adds aux['loss'] (eq. 4) and calls freeze_counts()
+    after each task (eq. 3's penalty)."""
 
     def __init__(self, cfg, size, top_k=1, lam=0.5, token="state", layer=0, history=None,
                  query_time=True, n_identity=0, keys=True):
@@ -755,7 +723,7 @@ class KeyPool(nn.Module):
 
 class ModulationPool(KeyPool):
     """L2M (section 2.2): `size` keys (30), each with its own modulator, LoRA matrices (kind
-    'lora', rank 8, on `targets` of every block, A initialised by `init`, see LoRA) or (IA)3
+    'lora', rank 8, on `targets` of every block, see LoRA) or (IA)3
     vectors ('ia3', appendix 'Alternative Modulators'). Each sample is modulated by its best key's
     modulator (eq. 3); a batch may mix modulators, all in one pass.
     oracle: L2M-oracle, the modulator is the task index (pass task; size = number of tasks; no
@@ -765,13 +733,13 @@ class ModulationPool(KeyPool):
     """
 
     def __init__(self, cfg, size=30, kind="lora", rank=8, alpha=None, targets=("q", "v", "fc"),
-                 oracle=False, n_identity=0, init="authors", **query):
+                 oracle=False, n_identity=0, **query):
         super().__init__(cfg, size, n_identity=n_identity, keys=not oracle, **query)
         if kind not in ("lora", "ia3"):
             raise ValueError(f"modulator kind must be 'lora' or 'ia3', not {kind!r}")
         self.oracle = oracle
         if kind == "lora":
-            self.modulators = LoRA(cfg, rank, alpha, targets, n=size, init=init, pooled=True)
+            self.modulators = LoRA(cfg, rank, alpha, targets, n=size, pooled=True)
         else:
             self.modulators = IA3(cfg, n=size, embeds=False)
 

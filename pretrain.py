@@ -172,39 +172,29 @@ def to_tensors(batch: dict, device) -> dict:
     return t
 
 
-SAC_MINUTES = {"small": 9}  # per DMControl task on one CPU core (collect.py --policy sac, measured)
-
-
 def load_datasets(tasks: list[str], data: str, preset: str | None = None):
     """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and
-    the collect.py commands that make them (collect.py skips complete tasks: a command is safe to
-    rerun)."""
+    the collect.py commands that make them (collect.py skips complete tasks: safe to rerun)."""
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
-    if missing:
-        policy = {"metaworld": "--policy scripted",
-                  "dmcontrol": "--policy sac" + (f" --preset {preset}" if preset else "")}
-        groups = {}  # a --suite for each whole suite that is missing (the largest first)
-        for name, members in sorted(collect.SUITES.items(), key=lambda kv: -len(kv[1])):
-            covered = {t for g in groups.values() for t in g}
-            one_domain = len({collect.domain_of(t) for t in members}) == 1
-            if one_domain and set(members) <= set(missing) - covered:
-                groups[f"--suite {name}"] = members
+    if not missing:
+        return {t: collect.load_dataset(folder(t)) for t in tasks}
+    groups = {}   # a --suite for each whole suite that is missing (the largest first), else --tasks
+    for name, members in sorted(collect.SUITES.items(), key=lambda kv: -len(kv[1])):
         covered = {t for g in groups.values() for t in g}
-        for domain in policy:  # anything not covered by a suite: --tasks lists
-            rest = [t for t in missing if collect.domain_of(t) == domain and t not in covered]
-            if rest:
-                groups[f"--tasks {','.join(rest)}"] = rest
-        cmds = [f"`python collect.py {sel} {policy[collect.domain_of(ts[0])]} --out {data}`"
-                for sel, ts in groups.items()]
-        names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more"
-                                          if len(missing) > 5 else "")
-        n_sac = sum(collect.domain_of(t) == "dmcontrol" for t in missing)
-        cost = (f" (SAC: ~{n_sac * SAC_MINUTES[preset]} min on one CPU core)"
-                if n_sac and preset in SAC_MINUTES else "")
-        raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks "
-                                f"({names}); make them with {' and '.join(cmds)}{cost}")
-    return {t: collect.load_dataset(folder(t)) for t in tasks}
+        if set(members) <= set(missing) - covered:
+            groups[f"--suite {name}"] = members
+    covered = {t for g in groups.values() for t in g}
+    rest = [t for t in missing if t not in covered]
+    if rest:
+        groups[f"--tasks {','.join(rest)}"] = rest
+    flags = f" --preset {preset}" if preset and preset != "small" else ""
+    cmds = [f"`python collect.py {sel}{flags} --out {data}`" for sel in groups]
+    names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    cost = (" (the paper's SAC: hours per task)" if preset == "paper" else
+            " (scripted and shipped experts: about a minute per task)")
+    raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks "
+                            f"({names}); make them with {' and '.join(cmds)}{cost}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -286,18 +276,7 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
                 r["normalized_score_own_data"] = collect.own_data_score(
                     task, r["return"], targets[task].meta)
         per_task[task] = r
-    mw = [r["success_rate"] for r in per_task.values() if "success_rate" in r]
-    dmc = [r["normalized_score"] for r in per_task.values() if "normalized_score" in r]
-    # the paper's 'Mean Reward'
-    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
-    if mw:
-        agg["metaworld_success_rate"] = float(np.mean(mw))
-        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"]
-                                                           for r in per_task.values()
-                                                           if "success_rate_any" in r]))
-    if dmc:
-        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
-    return {"aggregate": agg, "tasks": per_task}
+    return {"aggregate": collect.aggregate_scores(per_task), "tasks": per_task}
 
 
 def summary(ev: dict) -> str:
@@ -383,8 +362,8 @@ def check_compatible(saved: dict, record: dict, path) -> None:
                                 "flags to continue it, or a new --out")
 
 
-def micro_batch(cfg: TrainConfig, world: int) -> int:
-    """Sequences per micro-batch: the batch split over `world` processes and --grad-accum steps."""
+def sequences_per_micro_batch(cfg: TrainConfig, world: int) -> int:
+    """The batch split over `world` processes and --grad-accum steps."""
     per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
     if rem or per_rank == 0:
         raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
@@ -392,47 +371,88 @@ def micro_batch(cfg: TrainConfig, world: int) -> int:
     return per_rank
 
 
+def restore(ckpt_path: Path, record: dict, raw, optimizer, data_rng, rank, world, device) -> int:
+    """Load a killed run's checkpoint into model, optimizer and RNGs (after checking that it is
+    this run's); -> its step."""
+    ckpt = collect.read_checkpoint(ckpt_path, device)
+    check_compatible(ckpt["config"], record, ckpt_path)
+    raw.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    data_rng.bit_generator.state = ckpt["rng"]["data"]
+    random.setstate(ckpt["rng"]["python"])
+    if len(ckpt["rng"]["torch"]) == world:   # a different process count: fresh dropout streams
+        cpu_state, cuda_state = ckpt["rng"]["torch"][rank]
+        torch.set_rng_state(cpu_state.cpu())
+        if cuda_state is not None and device.type == "cuda":
+            torch.cuda.set_rng_state(cuda_state.cpu(), device)
+    return ckpt["step"]
+
+
+def check_finite(loss: float, grad_norm: float, step: int) -> None:
+    """A NaN or infinite loss stops the run before it touches the weights."""
+    for what, x in (("loss", loss), ("gradient norm", grad_norm)):
+        if not math.isfinite(x):
+            raise collect.UserError(f"{what} became {'NaN' if math.isnan(x) else x} at step "
+                                    f"{step + 1}; lower --lr or check the data (the last "
+                                    "checkpoint is untouched)")
+
+
+class StopSignal:
+    """SIGTERM (what schedulers send before preempting) while inside: `requested()` turns true, on
+    every rank at the same update, so that they all write the checkpoint and stop together."""
+
+    def __init__(self, world: int, device):
+        self.world, self.device, self.flag = world, device, False
+
+    def __enter__(self):
+        self.previous = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "flag", True))
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGTERM, self.previous)
+
+    def requested(self) -> bool:
+        if self.world > 1:
+            flag = torch.tensor([float(self.flag)], device=self.device)
+            dist.all_reduce(flag)
+            self.flag = bool(flag.item())
+        return self.flag
+
+
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
           eval_tasks=None, eval_targets=None, resume: bool = False):
-    """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates; write
-    metrics.jsonl, ckpt.pt and eval.json into the run folder `out` (rank 0). Returns the final
-    evaluation (None without one). Every stage trains through here:
+    """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates, writing
+    metrics.jsonl, ckpt.pt and eval.json into the run folder `out`; -> the final evaluation (None
+    without one). Every stage trains through here:
 
-      * freeze parameters (requires_grad=False) before calling: the optimizer gets exactly the
-        trainable ones (`MDDT.configure_optimizer`, which decays only the trunk's matmul weights);
-      * method: None (the plain MDDT) or a method of model.py, attached to the model (so it trains,
-        checkpoints and moves with it), called `kwargs, aux = method(model, batch, task)` on every
-        micro-batch: kwargs go to model.forward (prompt, prefix, mod), aux["loss"] is added to the
-        action loss (the pools' key term, EWC's penalty); task (B,): each sample's index into
-        eval_tasks (L2M-oracle routes by it);
-      * record: what the checkpoint records about the run beside the loop settings (e.g. its stage);
+      * freeze parameters before calling: the optimizer gets exactly the trainable ones;
+      * method: None (the plain MDDT) or a method of model.py attached to the model, called
+        `kwargs, aux = method(model, batch, task)` on every micro-batch: kwargs go to the MDDT
+        (prompt, prefix, mod), aux["loss"] is added to the action loss; task (B,): each sample's
+        index into eval_tasks;
+      * record: what config.json and the checkpoint record beside the loop (e.g. the stage);
       * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks).
-    Under torchrun `model` is wrapped in DistributedDataParallel here.
 
-    Every process draws the same global batch from the same data RNG and takes its slice, and every
-    micro-batch's loss is weighted by its share of the batch's valid action tokens, so 1 process, N
-    processes and any --grad-accum compute the same update (up to float rounding; dropout differs).
+    Every process draws the same global batch and takes its slice, each micro-batch's loss weighted
+    by its share of the batch's action tokens: 1 process, N processes (torchrun: DDP) and any
+    --grad-accum compute the same update, up to rounding.
     """
+    # 1) processes, device, optimizer, RNGs; resume a killed run
     rank, world, device = distributed()
-    out = Path(out)
+    out, tasks = Path(out), list(datasets)
     ckpt_path, metrics_path = out / "ckpt.pt", out / "metrics.jsonl"
-    tasks = list(datasets)
-    per_rank = micro_batch(cfg, world)
+    per_rank = sequences_per_micro_batch(cfg, world)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     bf16 = cfg.bf16 and collect.bf16_available(device)
-    model.to(device)
-    raw = model  # the MDDT itself, for loss/act/state_dict; `model` may become its DDP wrapper
+    raw = model.to(device)   # the MDDT itself; `model` may become its DDP wrapper
     optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
-    # the same stream on every rank: the same global batch
-    data_rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed + rank)  # dropout: each rank its own masks
-    eval_tasks = eval_tasks or tasks
-    eval_targets = eval_targets or datasets
-    # each training task's index into eval_tasks: the `task` a method sees (L2M-oracle's modulator)
+    data_rng = np.random.default_rng(cfg.seed)   # the same on every rank: the same global batch
+    torch.manual_seed(cfg.seed + rank)           # dropout: each rank its own masks
+    eval_tasks, eval_targets = eval_tasks or tasks, eval_targets or datasets
     task_ids = torch.tensor([eval_tasks.index(t) if t in eval_tasks else i
                              for i, t in enumerate(tasks)])
-    stage = record is not None  # a stage's run (it has a config.json), not one task of a sequence
+    stage = record is not None   # a stage's run (with a config.json), not one task of a sequence
     record = {**(record or {}), "train": dataclasses.asdict(cfg),
               "model": dataclasses.asdict(raw.cfg), "tasks": tasks}
     step = 0
@@ -440,25 +460,12 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         if not resume:
             raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, "
                                     "or a new --out")
-        ckpt = collect.read_checkpoint(ckpt_path, device)
-        check_compatible(ckpt["config"], record, ckpt_path)
-        raw.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = ckpt["step"]
-        data_rng.bit_generator.state = ckpt["rng"]["data"]
-        random.setstate(ckpt["rng"]["python"])
-        # a different process count gets fresh dropout streams
-        if len(ckpt["rng"]["torch"]) == world:
-            cpu_state, cuda_state = ckpt["rng"]["torch"][rank]
-            torch.set_rng_state(cpu_state.cpu())
-            if cuda_state is not None and device.type == "cuda":
-                torch.cuda.set_rng_state(cuda_state.cpu(), device)
+        step = restore(ckpt_path, record, raw, optimizer, data_rng, rank, world, device)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        # keep only what the checkpoint has seen: a killed run may have logged steps past its
-        # checkpoint, and a kill during a write leaves a torn last line
-        kept = [l for l in _json_lines(metrics_path) if json.loads(l)["step"] <= step]
-        collect.atomic_write(metrics_path, lambda tmp: Path(tmp).write_text("".join(kept)))
+        kept = collect.read_jsonl(metrics_path, upto=step)   # what the checkpoint has seen
+        collect.atomic_write(metrics_path, lambda tmp: Path(tmp).write_text(
+            "".join(json.dumps(r) + "\n" for r in kept)))
         if stage:
             collect.write_json(out / "config.json", {**record, "world_size": world, "bf16": bf16})
     if world > 1:
@@ -466,13 +473,11 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             model, [device] if device.type == "cuda" else None)
     params = [p for g in optimizer.param_groups for p in g["params"]]
 
-    def action_loss(mb, kw):  # -> the action loss (CE, or MSE for the DT) on one micro-batch
+    def action_loss(mb, kw):   # CE over action tokens (MSE for the DT) on one micro-batch
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             pred = model(**mb, **kw)
         return raw.loss(pred.float(), mb["actions"], mb["act_mask"])
-    # compile the plain MDDT step (pre-training, full fine-tuning);
-    # the methods' hooks change per batch
-    if cfg.compile and method is None:
+    if cfg.compile and method is None:   # the methods' hooks change per batch: eager
         action_loss = torch.compile(action_loss, dynamic=False)
 
     def log(entry):
@@ -481,38 +486,31 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                 f.write(json.dumps(entry) + "\n")
 
     def run_eval():
-        ev = None
-        if rank == 0 and cfg.eval_episodes > 0:
-            ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes,
-                          cfg.seed + EVAL_SEED_OFFSET, device, bf16, method, label=f"eval @ {step}")
-            ev["step"] = step
-            log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
-            collect.write_json(out / "eval.json", ev)
-            print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
+        if rank != 0 or cfg.eval_episodes == 0:
+            return None
+        ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes,
+                      cfg.seed + EVAL_SEED_OFFSET, device, bf16, method, label=f"eval @ {step}")
+        ev["step"] = step
+        log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
+        collect.write_json(out / "eval.json", ev)
+        print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
         return ev
 
-    def checkpoint():
-        save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, record, rank, world, device)
-
-    stop = {"signal": False}  # SIGTERM: finish the update, checkpoint, exit
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.update(signal=True))
     progress = collect.Progress(cfg.steps, f"train {out.name}") if rank == 0 else None
     context = raw.cfg.context
     tokens_per_step = cfg.batch_size * context * raw.cfg.tokens_per_step
     window_loss, window_steps, t_log = 0.0, 0, time.time()
     model.train()
-    try:
+    with StopSignal(world, device) as stop:
         while step < cfg.steps:
-            # 1) the learning rate of this step, one global batch
+            # 2) the learning rate of this step (eq.: warm-up, cosine), one global batch
             lr = lr_at(step, cfg)
             for g in optimizer.param_groups:
                 g["lr"] = lr
             batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, context, data_rng)
-            # action tokens with a loss, whole batch
-            n_valid = float((batch["act_dim"] * context).sum())
-            # action loss, the method's aux loss
-            stats = torch.zeros(2, device=device)
-            # 2) forward and backward over this rank's micro-batches
+            n_valid = float((batch["act_dim"] * context).sum())   # action tokens with a loss
+            stats = torch.zeros(2, device=device)                 # action loss, method's loss
+            # 3) forward and backward over this rank's micro-batches
             for a in range(cfg.grad_accum):
                 i = rank * cfg.grad_accum + a
                 part = {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
@@ -521,8 +519,7 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                 sync = a == cfg.grad_accum - 1 or world == 1
                 with (nullcontext() if sync else model.no_sync()):
                     loss = action_loss(mb, kw)
-                    # this micro-batch's share of the global mean;
-                    # DDP averages over ranks, hence * world
+                    # its share of the global mean; DDP averages over ranks, hence * world
                     w = float(part["act_dim"].sum()) * context / n_valid
                     total = loss * w * world
                     stats[0] += loss.detach() * w
@@ -532,24 +529,19 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                     total.backward()
             if world > 1:
                 dist.all_reduce(stats)
-            # 3) clip, refuse a non-finite loss before it touches the weights, update
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            loss_value, grad_value = float(stats.sum()), float(grad_norm)
-            if not (math.isfinite(loss_value) and math.isfinite(grad_value)):
-                bad = loss_value if not math.isfinite(loss_value) else grad_value
-                what = "loss" if not math.isfinite(loss_value) else "gradient norm"
-                raise collect.UserError(f"{what} became {'NaN' if math.isnan(bad) else bad} "
-                                        f"at step {step + 1}; lower --lr or check the data "
-                                        "(the last checkpoint is untouched)")
+            # 4) clip, refuse a non-finite loss before it touches the weights, update
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            loss_value = float(stats.sum())
+            check_finite(loss_value, grad_norm, step)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
             window_loss, window_steps = window_loss + loss_value, window_steps + 1
-            # 4) log, evaluate, checkpoint
+            # 5) log, evaluate, checkpoint (evaluation first: checkpoint k means evaluation k done)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 dt = time.time() - t_log
                 entry = {"step": step, "loss": window_loss / window_steps, "lr": lr,
-                         "grad_norm": grad_value,
+                         "grad_norm": grad_norm,
                          "tokens_per_s": round(tokens_per_step * window_steps / dt),
                          "steps_per_s": round(window_steps / dt, 3)}
                 if method is not None:
@@ -558,41 +550,22 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                 window_loss, window_steps, t_log = 0.0, 0, time.time()
             if progress:
                 progress.update(step, f"loss {loss_value:.4f} lr {lr:.2e}")
-            # evaluate before checkpointing: a checkpoint at step k means evaluation k is done
             evaluate_now = cfg.eval_every > 0 and step % cfg.eval_every == 0 and step < cfg.steps
             if evaluate_now:
                 run_eval()
                 t_log = time.time()
-            # every rank must stop at the same update, as they all write the checkpoint
-            if world > 1:
-                stopping = torch.tensor([float(stop["signal"])], device=device)
-                dist.all_reduce(stopping)
-                stop["signal"] = bool(stopping.item())
-            if step % cfg.ckpt_every == 0 or evaluate_now or stop["signal"] or step == cfg.steps:
-                checkpoint()
-            if stop["signal"]:
+            stopping = stop.requested()
+            if step % cfg.ckpt_every == 0 or evaluate_now or stopping or step == cfg.steps:
+                save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, record, rank, world,
+                                device)
+            if stopping:
                 raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, "
                               "continue with --resume")
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    # the end (also of a resumed, finished run): evaluate unless the last evaluation is of this step
+    # 6) the final evaluation, unless the last one is of this step (a resumed, finished run)
     done = out / "eval.json"
     if rank == 0 and done.exists() and collect.read_json(done).get("step") == step:
         return collect.read_json(done)
     return run_eval()
-
-
-def _json_lines(path: Path) -> list[str]:
-    """The complete JSON lines of a .jsonl file; a torn last line (a kill mid-write) is dropped."""
-    lines = path.read_text().splitlines(keepends=True) if path.exists() else []
-    good = []
-    for line in lines:
-        try:
-            json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        good.append(line if line.endswith("\n") else line + "\n")
-    return good
 
 
 def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
@@ -731,7 +704,7 @@ def main(argv=None):
     run, loop, args = parse_config(argv)
     tasks = collect.resolve_tasks(run.suite, run.tasks)
     rank = int(os.environ.get("RANK", 0))
-    micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
+    sequences_per_micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
     if rank == 0:
         collect.check_writable(Path(run.out), [Path(run.out)])
     datasets = load_datasets(tasks, run.data, args.preset)

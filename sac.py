@@ -1,7 +1,8 @@
 """Soft Actor-Critic, the paper's data collector (appendix 'Dataset'), in one file.
 
-    agent = SAC(obs_dim, act_dim, SACConfig.dmcontrol())
-    run = sac_collect(env, steps=100_000, act_dim=act_dim)   # -> its whole replay buffer
+    import sac
+    run = sac.train(env, 100_000, sac.SACConfig.dmcontrol(), act_dim=6)   # -> its replay buffer
+    run["agent"].act(obs, deterministic=True)                            # the trained policy
 
 Pure algorithm: torch and numpy only; `collect.py` gives it the environments and writes its replay
 buffers (`--policy sac`) and its trained actors (`--train-experts`).
@@ -38,7 +39,7 @@ import torch.nn.functional as F
 
 @dataclass
 class SACConfig:
-    """Paper defaults for Meta-World; `SACConfig.dmcontrol()` gives DMControl's."""
+    """The paper's settings for Meta-World (the defaults); `SACConfig.dmcontrol()`: DMControl's."""
     hidden: int = 256              # 1024 for DMControl
     n_hidden: int = 3              # hidden layers; + the output layer: "4 linear layers"
     ln_act: str = "tanh"           # activation after the first layer's LayerNorm (authors' code)
@@ -55,13 +56,9 @@ class SACConfig:
     update_every: int = 50         # environment steps between training phases (SB3 train_freq)
     gradient_steps: int = 50       # per phase: Meta-World 50 every 50, DMControl 1 every 1
     # speed knobs: how fast the update runs, not what it computes (bf16: up to rounding)
-    compile: bool = True           # torch.compile the update: ~40 s once (s with inductor's cache)
+    compile: bool = True           # torch.compile the update (compiles once, ~1 min)
     bf16: bool = True              # bfloat16 matmuls in the hidden h x h layers (False: as SB3)
     threads: int = 1               # torch intra-op threads (1: run one process per core instead)
-
-    @classmethod
-    def metaworld(cls, **kw) -> "SACConfig":
-        return cls(**kw)
 
     @classmethod
     def dmcontrol(cls, **kw) -> "SACConfig":
@@ -89,7 +86,7 @@ def init_mlp(n: int, inp: int, out: int, cfg: SACConfig, gen: torch.Generator) -
 
 def _tanh(x: torch.Tensor) -> torch.Tensor:
     """tanh; when compiled written as 1 - 2 / (exp(2x) + 1), the same function, for which inductor's
-    CPU code is ~3x faster than for torch.tanh (measured: 82 vs 246 us on 2x256x256)."""
+    CPU code is faster than for torch.tanh."""
     return 1 - 2 / (torch.exp(2 * x) + 1) if torch.compiler.is_compiling() else torch.tanh(x)
 
 
@@ -149,9 +146,8 @@ def twin_q(p: dict, obs: torch.Tensor, act: torch.Tensor, cfg: SACConfig) -> tor
 
 # --------------------------------------------------------------------------------------------------
 # Adam (torch.optim.Adam's arithmetic, SB3's defaults) on lists of tensors. Kept over torch's own:
-# torch.optim.Adam.step always breaks the compiled graph, and inside the compiled update it ran at
-# 0.7-0.9x this one's updates/s (foreach or fused; `python bench.py --only sac_adam`, one thread);
-# torch's functional foreach Adam, which does fit the one graph, at 0.8-1.0x.
+# torch.optim.Adam.step always breaks the compiled graph (`python bench.py --only sac_adam`
+# compares them).
 
 class Adam:
     def __init__(self, params: list, lr: float, betas=(0.9, 0.999), eps: float = 1e-8):
@@ -352,7 +348,7 @@ class ReplayBuffer:
         self.n = n
 
 
-def sac_evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
+def evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
     """Mean return and success rate of the deterministic policy (success: info['success'] at some
     step of the episode)."""
     returns, successes = [], []
@@ -369,7 +365,7 @@ def sac_evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
     return float(np.mean(returns)), float(np.mean(successes))
 
 
-def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None,
+def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None,
                 eval_env=None, eval_every: int = 10_000, eval_episodes: int = 10,
                 state: dict | None = None, checkpoint_every: int = 0, on_checkpoint=None,
                 act_dim: int = None, on_eval=None) -> dict:
@@ -391,7 +387,8 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
          too, otherwise the resumed run sees a different (equally distributed) stream of episodes.
     Returns {observations (N, obs_dim) f32, actions (N, act_dim) f32, rewards (N,) f32,
              terminals (N,) bool, episode_ends (E,) int64 (exclusive ends, last == N),
-             episode_returns (E,), episode_successes (E,) bool, curve [{step, return, success}],
+             episode_returns (E,), episode_successes (E,) bool (at any step), episode_last_successes
+             (E,) bool (the flag at the last step), curve [{step, return, success}],
              state (as for on_checkpoint), agent (the SAC)}.
     """
     if state is None:
@@ -403,12 +400,13 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
     buf = ReplayBuffer(steps, obs_dim, act_dim)
     rng = np.random.default_rng(seed)                  # the uniformly random warm-up actions
     run = {"step": 0, "episode_ends": [], "episode_returns": [], "episode_successes": [],
-           "curve": []}
+           "episode_last_successes": [], "curve": []}
     if state is not None:
         agent.load_state_dict(state["agent"])
         buf.load(state["buffer"])
         rng.bit_generator.state = state["np_rng"]
-        run = {k: (list(state[k]) if isinstance(state[k], list) else state[k]) for k in run}
+        run = {k: (list(state.get(k, v)) if isinstance(v, list) else state[k])
+               for k, v in run.items()}
         for e, key in ((env, "env_rng"), (eval_env, "eval_env_rng")):
             if e is not None and state.get(key) is not None and hasattr(e, "set_rng_state"):
                 e.set_rng_state(state[key])
@@ -442,13 +440,14 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
             run["episode_ends"].append(t)
             run["episode_returns"].append(ep_ret)
             run["episode_successes"].append(ep_success)
+            run["episode_last_successes"].append(bool(info.get("success", False)))
             ep_ret, ep_success, obs = 0.0, False, None
         # SB3's schedule: after every `update_every` steps, once past learning_starts
         if t > cfg.learning_starts and t % cfg.update_every == 0:
             for _ in range(cfg.gradient_steps):
                 losses = agent.update(*buf.sample(cfg.batch_size))
         if eval_env is not None and eval_every and t % eval_every == 0:
-            ret, success = sac_evaluate(agent, eval_env, eval_episodes)
+            ret, success = evaluate(agent, eval_env, eval_episodes)
             run["curve"].append({"step": t, "return": ret, "success": success})
             stop = on_eval is not None and bool(on_eval(t, ret, agent))
         if progress is not None and (t % 1000 == 0 or t == steps):
@@ -469,4 +468,5 @@ def sac_collect(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, pr
             "episode_ends": np.asarray(run["episode_ends"], np.int64),
             "episode_returns": np.asarray(run["episode_returns"], np.float64),
             "episode_successes": np.asarray(run["episode_successes"], bool),
+            "episode_last_successes": np.asarray(run["episode_last_successes"], bool),
             "curve": run["curve"], "state": snapshot(), "agent": agent}

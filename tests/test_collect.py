@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
@@ -377,3 +378,26 @@ def test_cli_collects_skips_and_survives_a_kill(tmp_path):
     assert not (out / "dmcontrol" / "walker-walk").exists()
     r = run_cli("--check", "--out", str(out))
     assert r.returncode == 0 and "walker-walk" not in r.stdout
+
+
+def test_expert_dataset_is_well_above_random():
+    """--policy expert: a shipped actor's rollouts score near the authors' data mean, far above a
+    random policy (cartpole-balance: random 350, the authors' data mean 939)."""
+    data, info = collect.collect_expert("cartpole-balance", 2, seed=123, noise_start=0.0)
+    returns = collect.episode_stats(data["rewards"], data["episode_ends"])
+    random, data_mean = collect.DMC_RANDOM_AND_DATA_MEAN["cartpole-balance"]
+    assert len(returns) == 2 and returns.min() > random + 0.8 * (data_mean - random)
+    assert info["expert_sha256"] == collect.sha256(collect.expert_path("cartpole-balance"))
+
+
+def test_shipped_files_match_the_readme():
+    """Every shipped weight file (the DMControl experts, the small base) has its sha256 in the
+    README, and every file the README lists is shipped."""
+    root = Path(__file__).parents[1]
+    row = r"`((?:experts/[\w-]+|results/small/model)\.pt)`\s*\|\s*`([0-9a-f]{64})`"
+    listed = dict(re.findall(row, (root / "README.md").read_text()))
+    shipped = sorted(p.relative_to(root).as_posix()
+                     for p in [*root.glob("experts/*.pt"), root / "results/small/model.pt"])
+    assert sorted(listed) == shipped
+    for name, digest in listed.items():
+        assert collect.sha256(root / name) == digest, name

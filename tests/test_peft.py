@@ -370,11 +370,6 @@ def test_lora_init_matches_authors():
         assert all((B == 0).all() for B in lora.B.values())
     assert abs(kaiming_bound((L, 6 * r * d)) - 0.0052) < 1e-4
     assert abs(kaiming_bound((30, L, 6, d, r)) - 0.0021) < 1e-4
-    old = LoRA(cfg, init="normal")  # the paper's 'normal around zero', std 1 / sqrt(in)
-    assert abs(old.A["q"].std() * d ** 0.5 - 1) < 0.02
-    assert old.A["q"].std() > 11 * single.A["q"].std()  # 12x: std 1 / sqrt(d) vs b / sqrt(3)
-    with pytest.raises(ValueError, match="normal"):
-        LoRA(cfg, init="kaiming")
 
 
 @pytest.mark.parametrize("name", ["lora", "ia3", "adapters", "prompt-tuning", "l2m", "l2m-ia3",

@@ -255,9 +255,9 @@ def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
 
     r = cli(*FAST, "--tasks", TASKS + ",cartpole-balance,hammer", "--data", data,
             "--out", tmp_path / "x")
-    assert_one_line_error(r, "cartpole-balance", "hammer-v3",
-                          "collect.py --tasks hammer-v3 --policy scripted",
-                          "collect.py --tasks cartpole-balance --policy sac")
+    assert_one_line_error(r, "no dataset for 2 of 5 tasks (cartpole-balance, hammer-v3)",
+                          "`python collect.py --tasks cartpole-balance,hammer-v3 --preset tiny "
+                          f"--out {data}`")
     assert not (tmp_path / "x").exists()
 
     nan = tmp_path / "nan"

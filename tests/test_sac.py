@@ -247,7 +247,7 @@ SMALL = dict(hidden=32, compile=False, update_every=5, gradient_steps=5, batch_s
 
 
 def test_collect_returns_the_whole_buffer_as_episodes():
-    out = S.sac_collect(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1,
+    out = S.train(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1,
                         eval_env=ToyEnv(1), eval_every=250, eval_episodes=2)
     n = len(out["rewards"])
     ends = out["episode_ends"]
@@ -271,21 +271,21 @@ def test_collect_returns_the_whole_buffer_as_episodes():
 @pytest.mark.parametrize("bf16", [False, True])
 def test_collect_resumes_exactly_from_a_checkpoint(bf16):
     cfg = S.SACConfig(**SMALL, bf16=bf16)
-    full = S.sac_collect(ToyEnv(0), 600, cfg, seed=3, act_dim=1)
+    full = S.train(ToyEnv(0), 600, cfg, seed=3, act_dim=1)
     saved = []
-    S.sac_collect(ToyEnv(0), 600, cfg, seed=3, act_dim=1, checkpoint_every=200,
+    S.train(ToyEnv(0), 600, cfg, seed=3, act_dim=1, checkpoint_every=200,
                   on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
     assert saved and all(st["step"] == st["episode_ends"][-1] for st in saved)
     state = saved[0]
     # the environment's RNG comes from the state, not from ToyEnv(123)
-    resumed = S.sac_collect(ToyEnv(123), 600, cfg, seed=3, act_dim=1, state=state)
+    resumed = S.train(ToyEnv(123), 600, cfg, seed=3, act_dim=1, state=state)
     for k in ("observations", "actions", "rewards", "episode_ends"):
         np.testing.assert_array_equal(resumed[k], full[k])
     for k in ("actor", "critic"):
         for name, v in full["state"]["agent"][k].items():
             torch.testing.assert_close(resumed["state"]["agent"][k][name], v)
     # and a finished run can be extended
-    longer = S.sac_collect(ToyEnv(0), 700, cfg, seed=3, act_dim=1, state=full["state"])
+    longer = S.train(ToyEnv(0), 700, cfg, seed=3, act_dim=1, state=full["state"])
     assert len(longer["rewards"]) == 700
     np.testing.assert_array_equal(longer["rewards"][:600], full["rewards"])
 
@@ -311,7 +311,7 @@ def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
 
 
 def test_eval_every_zero_means_no_evaluation():
-    out = S.sac_collect(ToyEnv(0), 200, S.SACConfig(**SMALL), seed=0, act_dim=1,
+    out = S.train(ToyEnv(0), 200, S.SACConfig(**SMALL), seed=0, act_dim=1,
                         eval_env=ToyEnv(1), eval_every=0)
     assert out["curve"] == [] and len(out["rewards"]) == 200
 
