@@ -7,8 +7,8 @@
 
 A pure reader of run folders. Every run under --runs is found by its `config.json`, whose "stage"
 says which script wrote it (pretrain, finetune, continual), not by where it lies: seeds and
-ablations live in folders of their own choosing. Only JSON is read (config.json, eval.json,
-results.json, done.json, metrics.jsonl); only the t-SNE loads a checkpoint. An unfinished run or a
+ablations live in folders of their own choosing. Only JSON is read (config.json, results.json,
+done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint. An unfinished run or a
 missing part is reported one line each and left out; a corrupt JSON file stops the analysis with
 one line naming it.
 
@@ -128,7 +128,7 @@ ABLATIONS = ("lora_rank", "lora_targets", "adapter_reduction", "prompt_length", 
              "ewc_lambda", "identity_keys", "pretrained", "data")
 MEASURE = {"metaworld": "success rate", "dmcontrol": "normalized score"}
 SHORT = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "reward"}
-AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # eval.json's
+AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # evaluate()'s
 
 # --------------------------------------------------------------------------------------------------
 # Statistics: IQM with stratified bootstrap confidence intervals (Agarwal et al. 2021, the paper's)
@@ -267,7 +267,7 @@ class SequenceRun:
     scores: dict    # task -> its score at the end (the matrix's last row)
     forgetting: dict  # task -> its score right after its own training minus at the end
     ret: float | None  # mean return at the end
-    ret_forgetting: float | None  # the mean forgetting in returns, from each task's done.json
+    ret_forgetting: float | None  # the mean forgetting in returns, from each task's evaluation
     fraction: float | None
     before: dict | None  # the pre-training tasks' aggregates before and after (--eval-pretrain)
     after: dict | None
@@ -346,7 +346,7 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
 
 
 def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
-    ev = collect.read_json(run / "eval.json") if (run / "eval.json").exists() else {}
+    ev = collect.last_evaluation(run) or {}
     settings = {**cfg["train"], **cfg.get("run", {})}  # the loop's settings and the run's (model)
     return PretrainRun(name=name, model_size=settings["model_size"], seed=settings["seed"],
                        step=ev.get("step"), tasks=ev.get("tasks", {}),
@@ -359,7 +359,7 @@ def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> li
                     score=or_nan(collect.task_score(t, r)),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
                     curve=curve(metrics, t), path=name)
-            for t, r in res["tasks"].items()]
+            for t, r in collect.last_evaluation(run)["tasks"].items()]
 
 
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
@@ -367,7 +367,7 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
     labels = label_of(cfg, usual, tasks)
     # the performance matrix from each task's evaluation, in the paper's metrics (row i: after
     # training on task i), and the same in returns: what success rates of 0 hide
-    evals = [collect.read_json(run / f"{i + 1:02d}-{t}" / "done.json")["eval"]["tasks"]
+    evals = [collect.last_evaluation(run / f"{i + 1:02d}-{t}")["tasks"]
              for i, t in enumerate(tasks)]
     matrix = np.array([[collect.task_score(t, ev[t]) for t in tasks] for ev in evals])
     returns = np.array([[ev[t]["return"] for t in tasks] for ev in evals])
@@ -599,7 +599,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
     rows, task_rows = [], []
     for run in runs:
         if not run.tasks:
-            notes.append(f"missing: {run.name}: no evaluation (eval.json) yet")
+            notes.append(f"missing: {run.name}: no evaluation in its metrics.jsonl yet")
             continue
         row = {"run": run.name, "model": run.model_size, "seed": run.seed}
         for domain, key, suite in (("metaworld", "metaworld_success_rate", "MT40"),

@@ -453,6 +453,15 @@ def read_jsonl(path, upto: int | None = None) -> list[dict]:
     return [r for r in records if upto is None or r["step"] <= upto]
 
 
+def last_evaluation(run) -> dict | None:
+    """A run folder's latest evaluation, {"step", "aggregate", "tasks"}, from its metrics.jsonl (the
+    one place an evaluation is stored); None before the first."""
+    evals = [r for r in read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
+    if not evals:
+        return None
+    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
+
+
 def read_checkpoint(path, device="cpu") -> dict:
     """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
     try:

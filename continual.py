@@ -44,20 +44,11 @@ QUERY_LAYERS = ("embedding", "first", "middle", "last")
 
 
 @dataclass
-class ContinualConfig:
-    """The paper's settings (appendix 'Continual Fine-Tuning'); PRESETS and flags override them."""
-    steps: int = flag(100_000, "updates per task", low=1)
-    batch_size: int = flag(256, "sequences per update", low=1)
-    lr: float | None = flag(None, "learning rate (default: L2M 5e-5 on CW10 and 1e-4 on DMC6, "
-                                  "L2P 1e-3, the rest 1e-4, as the appendix; times "
-                                  "--lr-scale)", low=0.0)
-    lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
-                                "small preset's few updates need a larger step)", low=0.0)
+class ContinualConfig(finetune.AdaptConfig):
+    """Continual fine-tuning's settings beside the shared ones (appendix 'Continual Fine-Tuning')."""
     eval_every: int = flag(50_000, "evaluate every task of the sequence every N updates (0: at the "
                                    "end of each task only)", low=0)
-    eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     pool_size: int | None = flag(None, "keys in the pool (default: 30 for L2M, 100 for L2P)", low=1)
-    lora_rank: int = flag(8, "rank of L2M's LoRA modulators", low=1)
     query_token: str = flag("state", "the tokens the query averages (eq. 2): state, action, "
                                      "reward, rtg, or several joined with '+'")
     query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the "
@@ -76,8 +67,6 @@ class ContinualConfig:
                                  "(section 3.3's task-agnostic retention: 100)", low=0)
     identity_steps: int | None = flag(None, "updates training the identity keys (default: --steps)",
                                       low=1)
-    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
-    seed: int = flag(0, "seeds the pool, the data sampling and evaluation", low=0)
 
 
 PRESETS = {
@@ -214,7 +203,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
             save_state(net, sub / "state.pt")
             row = [collect.task_score(t, ev["tasks"][t]) for t in tasks]
-            collect.write_json(sub / "done.json", {"row": row, "eval": ev})
+            collect.write_json(sub / "done.json", {"row": row})   # the task ended: its marker
             trained += 1
         elif i + 1 == len(tasks) or not (out / f"{i + 2:02d}-{tasks[i + 1]}").joinpath(
                 "done.json").exists():
@@ -227,7 +216,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
               file=sys.stderr)
     # The paper's metrics: the final average and forgetting; the pre-training tasks after
     m = np.array(matrix, float)
-    last = collect.read_json(out / f"{len(tasks):02d}-{tasks[-1]}" / "done.json")["eval"]
+    last = collect.last_evaluation(out / f"{len(tasks):02d}-{tasks[-1]}")
     results.update(matrix=matrix, final=float(m[-1].mean()),
                    forgetting=dict(zip(tasks, forgetting(m).tolist())),
                    mean_forgetting=float(forgetting(m).mean()),

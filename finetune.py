@@ -12,8 +12,8 @@ Methods: full fine-tuning (`ft`), the action head only (`ft-head`), the last blo
 `prompt-tuning`, `prefix-tuning`, `p-tuning-v2`) that keep the pre-trained model frozen; plus the
 multi-task baselines `ft-mt-scratch` and `ft-mt-pretrained`. Each run writes into
 OUT/<method>/<task>/: `config.json` (what the run computes from: method, tasks, settings, the base's
-sha256, the datasets' hashes), `metrics.jsonl`, `eval.json`, `finetuned.pt` (only what trained, and
-the base it needs), and last `results.json` (the final evaluation with `trainable_params` and
+sha256, the datasets' hashes), `metrics.jsonl` (losses and evaluations), `finetuned.pt` (only what
+trained, and the base it needs), and last `results.json` (`trainable_params`,
 `trainable_fraction`), which marks the run finished. A finished run is reused only by the same
 command; one with other settings in the same folder is refused, naming the flag that differs.
 """
@@ -46,29 +46,35 @@ MT_STEPS_PER_TASK = 0.625
 
 
 @dataclass
-class FinetuneConfig:
-    """The paper's settings (appendix 'Single-Task Fine-Tuning');
-    PRESETS and flags override them."""
+class AdaptConfig:
+    """The settings every run that adapts the pre-trained model shares (finetune.py and
+    continual.py); defaults: the paper's (appendix 'Single-Task Fine-Tuning', 'Continual
+    Fine-Tuning'). PRESETS and flags override them."""
     steps: int = flag(100_000, "updates per task (multi-task baselines: 0.625 of it per task)",
                       low=1)
     batch_size: int = flag(256, "sequences per update (the paper's continual batch size; its "
                                 "single-task one is not stated)", low=1)
-    lr: float | None = flag(None, "learning rate (default: 1e-4, the prompt methods 1e-3, as the "
-                                  "appendix; times --lr-scale)", low=0.0)
+    lr: float | None = flag(None, "learning rate (default: the appendix's for the method, see "
+                                  "finetune.default_lr; times --lr-scale)", low=0.0)
     lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
                                 "small preset's few updates need a larger step)", low=0.0)
-    eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end; "
-                                   "multi-task baselines: 0.625 x tasks times N)", low=0)
+    eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end of each "
+                                   "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
-    lora_rank: int = flag(8, "LoRA rank r (eq. 1)", low=1)
+    lora_rank: int = flag(8, "LoRA rank r (eq. 1), single-task or in L2M's pool", low=1)
+    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
+    seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
+                     low=0)
+
+
+@dataclass
+class FinetuneConfig(AdaptConfig):
+    """Single-task fine-tuning's settings beside the shared ones."""
     lora_targets: str = flag("q,v,fc", "the layers LoRA modulates: q, k, v, proj, fc, mlp_proj "
                                        "(section 2.2: query, value and the MLP)")
     prompt_length: int = flag(25, "tokens of prompt- and prefix-tuning's prompt", low=1)
     prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
     adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
-    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
-    seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
-                     low=0)
 
 
 PRESETS = {
@@ -256,7 +262,8 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
              "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,
              "pretrained": record["pretrained"]}
     collect.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
-    results = dict(ev or {}, method=method, trainable_params=trainable,
+    # (the evaluation itself is in metrics.jsonl: collect.last_evaluation)
+    results = dict(method=method, step=ev["step"] if ev else None, trainable_params=trainable,
                    trainable_fraction=trainable / total, wall_s=round(time.time() - t0, 1))
     collect.write_json(out / "results.json", results)
     return results
@@ -329,8 +336,9 @@ def main(argv=None):
     for m in methods:
         for group in ([tasks] if m in MULTI else [[t] for t in tasks]):
             name = group[0] if len(group) == 1 else args.suite or "+".join(group)
-            ev = run(m, group, cfg, pretrained, data, root / m / name, changed, args.preset)
-            print(f"{m} {name}: {pretrain.summary(ev) if 'aggregate' in ev else 'no evaluation'}")
+            run(m, group, cfg, pretrained, data, root / m / name, changed, args.preset)
+            ev = collect.last_evaluation(root / m / name)
+            print(f"{m} {name}: {pretrain.summary(ev) if ev else 'no evaluation'}")
 
 
 if __name__ == "__main__":

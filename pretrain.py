@@ -9,8 +9,7 @@ settings of appendix 'Pre-training'; evaluation rolls out every task in its real
     torchrun --standalone --nproc_per_node 4 pretrain.py --preset paper
 
 Writes into --out: `config.json` (stage, run and loop settings, model, tasks), `metrics.jsonl` (one
-JSON object per logged step and per evaluation), `eval.json` (the latest evaluation: per task and
-aggregated) and `ckpt.pt` (model, optimizer, step, RNG states, config; read it with
+JSON object per logged step and per evaluation: per task and aggregated) and `ckpt.pt` (model, optimizer, step, RNG states, config; read it with
 `torch.load(path, weights_only=True)`). `--resume` continues a killed run exactly; SIGTERM (what
 schedulers send before preempting) writes a checkpoint first. Every later stage trains with
 `train`, evaluates with `evaluate` and starts from `load_pretrained`.
@@ -53,7 +52,7 @@ class PretrainConfig:
     suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
     tasks: str | None = flag(None, "comma-separated task names instead of --suite")
     data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>)")
-    out: str | None = flag(None, "run folder: metrics.jsonl, eval.json, ckpt.pt "
+    out: str | None = flag(None, "run folder: config.json, metrics.jsonl, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
     model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")
     action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action "
@@ -422,7 +421,8 @@ class StopSignal:
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
           eval_tasks=None, eval_targets=None, resume: bool = False):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates, writing
-    metrics.jsonl, ckpt.pt and eval.json into the run folder `out`; -> the final evaluation (None
+    metrics.jsonl (losses and evaluations) and ckpt.pt into the run folder `out`; -> the final
+    evaluation, {"step", "aggregate", "tasks"} (None
     without one). Every stage trains through here:
 
       * freeze parameters before calling: the optimizer gets exactly the trainable ones;
@@ -492,7 +492,6 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                       cfg.seed + EVAL_SEED_OFFSET, device, bf16, method, label=f"eval @ {step}")
         ev["step"] = step
         log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
-        collect.write_json(out / "eval.json", ev)
         print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
         return ev
 
@@ -562,10 +561,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
                 raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, "
                               "continue with --resume")
     # 6) the final evaluation, unless the last one is of this step (a resumed, finished run)
-    done = out / "eval.json"
-    if rank == 0 and done.exists() and collect.read_json(done).get("step") == step:
-        return collect.read_json(done)
-    return run_eval()
+    last = collect.last_evaluation(out) if rank == 0 else None
+    return last if last is not None and last["step"] == step else run_eval()
 
 
 def state_stats(datasets: list) -> tuple[np.ndarray, np.ndarray]:
@@ -716,7 +713,7 @@ def main(argv=None):
     record = {"stage": "pretrain", "run": dataclasses.asdict(run)}
     ev = train(net, None, datasets, loop, run.out, record=record, resume=args.resume)
     if ev is not None and rank == 0:
-        print(f"final: {summary(ev)} -> {Path(run.out) / 'eval.json'}")
+        print(f"final: {summary(ev)} -> {Path(run.out) / 'metrics.jsonl'}")
     if dist.is_initialized():
         dist.barrier()  # the other ranks wait for rank 0's final evaluation
         dist.destroy_process_group()

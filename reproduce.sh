@@ -44,7 +44,7 @@ case "$preset" in
     step "4/5 continual fine-tuning"
     bash results/small/study_continual.sh
     step "5/5 tables and figures"
-    cp runs/small/pretrain/{config.json,eval.json,metrics.jsonl} results/small/runs/pretrain/
+    cp runs/small/pretrain/{config.json,metrics.jsonl} results/small/runs/pretrain/
     python analyze.py --runs results/small/runs --out results/small --data data/small \
       --tsne-checkpoint results/small/model.pt ;;
   paper)

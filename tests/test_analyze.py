@@ -113,7 +113,6 @@ def pretrain_run(run: Path, scores: dict, seed=0) -> None:
     (run / "config.json").write_text(json.dumps(cfg))
     ev = evaluation(scores)
     ev["aggregate"]["metaworld_success_rate"] = 0.5
-    (run / "eval.json").write_text(json.dumps({"step": 100, **ev}))
     write_metrics(run, {50: ev, 100: ev})
 
 
@@ -130,7 +129,7 @@ def finetune_run(run: Path, method: str, scores: dict, seed=0, base=BASE, finish
     write_metrics(run, {50: evaluation({t: s / 2 for t, s in scores.items()}), 100: ev})
     if finished:
         fraction = {"ft": 1.0, "lora": 0.01}.get(method, 0.002)
-        res = {"method": method, "step": 100, **ev, "trainable_params": 10,
+        res = {"method": method, "step": 100, "trainable_params": 10,
                "trainable_fraction": fraction, "wall_s": 1.0}
         (run / "results.json").write_text(json.dumps(res))
 
@@ -153,7 +152,7 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
         sub.mkdir()
         ev = {"aggregate": {"mean_return": float(returns[i].mean())},
               "tasks": {u: result(u, matrix[i, j], returns[i, j]) for j, u in enumerate(tasks)}}
-        (sub / "done.json").write_text(json.dumps({"row": matrix[i].tolist(), "eval": ev}))
+        (sub / "done.json").write_text(json.dumps({"row": matrix[i].tolist()}))
         write_metrics(sub, {i + 1: ev})
     if not finished:
         return
@@ -375,7 +374,7 @@ def test_partial_corrupt_and_empty_folders(tmp_path, capsys):
 
 
 def test_reward_forgetting_from_each_tasks_done_file(tmp_path):
-    """The continual table also gives forgetting in returns, from the NN-task/done.json evaluations:
+    """The continual table also gives forgetting in returns, from the NN-task evaluations:
     returns [[10, 0], [4, 8]] forget 10 - 4 = 6 and 8 - 8 = 0, mean 3."""
     tasks = ["hammer-v3", "push-wall-v3"]
     continual_run(tmp_path / "runs" / "ft", "ft", tasks, np.zeros((2, 2)),

@@ -185,9 +185,10 @@ def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     starts from fresh weights, ft-mt-pretrained from the checkpoint."""
     data, ckpt = base
     cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=4, eval_episodes=1, bf16=False)
-    ev = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
-                      tmp_path)
-    assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and ev["trainable_fraction"] == 1.0
+    res = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
+                       tmp_path)
+    ev = collect.last_evaluation(tmp_path)
+    assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and res["trainable_fraction"] == 1.0
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert max(m["step"] for m in lines) == 10  # round(8 * 0.625 * 2)
     assert [m["step"] for m in lines if "eval" in m] == [5, 10]  # 8 / 4 = 2 evaluations, as one task

@@ -165,7 +165,7 @@ def test_tiny_preset_end_to_end(data, tmp_path):
     assert all({"lr", "tokens_per_s", "grad_norm"} <= x.keys() for x in train)
     # starts near uniform over 64 bins, learns
     assert train[-1]["loss"] < train[0]["loss"] < np.log(64) + 0.1
-    ev = json.loads((tmp_path / "eval.json").read_text())
+    ev = collect.last_evaluation(tmp_path)
     assert ev["step"] == 40 and set(ev["tasks"]) == set(TASKS.split(","))
     assert ("success_rate" in ev["tasks"]["reach-v3"]
             and "normalized_score" in ev["tasks"]["point_mass-easy"])
@@ -237,7 +237,7 @@ def test_two_processes_match_one(data, tmp_path):
     a, b = losses(tmp_path / "one"), losses(tmp_path / "two")
     assert list(a) == list(b) == list(range(1, 7))
     np.testing.assert_allclose(list(b.values()), list(a.values()), rtol=0, atol=1e-5)
-    assert json.loads((tmp_path / "two/eval.json").read_text())["step"] == 6  # rank 0 evaluated
+    assert collect.last_evaluation(tmp_path / "two")["step"] == 6  # rank 0 evaluated
 
 
 def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
