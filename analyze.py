@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 from collections import Counter, defaultdict
 from contextlib import contextmanager
 from itertools import zip_longest

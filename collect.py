@@ -1,9 +1,10 @@
 """Stage 1 of the L2M pipeline: environments, the dataset format, and the data collectors.
 
-    python collect.py --suite mt40 --policy scripted --episodes 100    # -> data/small (--preset)
-    python collect.py --suite dmc10 --policy sac --preset small
-    python collect.py --import PATH --out data/paper
-    python collect.py --check                                           # validate data/small
+    python collect.py --suite mt40+dmc10                  # scripted + shipped experts -> data/small
+    python collect.py --suite dmc6 --policy sac           # SAC's replay buffer (the paper's)
+    python collect.py --tasks cheetah-run --train-experts # a DMControl expert -> experts/
+    python collect.py --import PATH --out data/paper      # the authors' released datasets
+    python collect.py --check                             # validate data/small
 
 Everything later reads what this file writes:
   * `make_env(task)`: Meta-World and DMControl tasks behind one gymnasium-style interface whose
@@ -15,9 +16,13 @@ Everything later reads what this file writes:
     `meta.json` (statistics, settings, sha256 of each array). `load_dataset` memory-maps and
     validates it and samples context windows by index arithmetic, so a 100M-transition dataset
     never has to fit in memory.
-  * Collectors: `sac` (the paper's appendix 'Dataset': the whole replay buffer of a SAC agent),
-    `scripted` (Meta-World's expert policies under a noise schedule from random to expert),
-    `random`.
+  * The paper's metrics: `task_score` (success at the last step; DMControl's score normalized by
+    the authors' constants).
+  * Collectors: `scripted` (Meta-World's experts, holding success), `expert` (the shipped DMControl
+    SAC actors), `sac` (the paper's: the whole replay buffer of a SAC agent, sac.py), `random`;
+    the first two under a noise schedule from random to competent, the shape of a replay buffer.
+  * The plumbing every stage imports (one-line errors, the argument parser, atomic files, progress
+    with an ETA), at the end: the first stage is where shared code lives.
 """
 from __future__ import annotations
 
@@ -114,33 +119,6 @@ PAPER_TARGET_RETURN = {
     "pendulum-swingup": 1000.0, "point_mass-easy": 998.373, "reacher-easy": 1000.0,
     "reacher-hard": 1000.0, "walker-run": 513.464, "walker-stand": 999.82, "walker-walk": 982.159,
 }
-
-
-class UserError(Exception):
-    """Bad input. The scripts print it as one line, without a traceback, and exit with code 2."""
-
-
-def run_main(main) -> None:
-    """Run a stage's `main()`; bad input ends as one clear line instead of a traceback."""
-    try:
-        main()
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse whose own errors (an unknown flag, a non-number) are one UserError line too."""
-
-    def error(self, message):
-        raise UserError(f"{message} (see --help)")
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """--help shows every flag's default; a flag whose default is None explains it in its help."""
-
-    def _get_help_string(self, action):
-        return action.help if action.default is None else super()._get_help_string(action)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -360,41 +338,6 @@ class VecEnv:
         return self.obs.copy(), rewards, self.done.copy()
 
 
-def bf16_available(device: torch.device) -> bool:
-    """Whether bf16 is native here: a GPU that supports it, or a CPU with AMX or AVX512-BF16.
-    Elsewhere a CPU emulates bf16, several times slower than fp32, so every stage runs fp32."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
-                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
-
-
-# --------------------------------------------------------------------------------------------------
-# Progress with an ETA (stderr, at most once a second)
-
-class Progress:
-    def __init__(self, total: int, label: str = "", unit: str = "steps"):
-        self.total, self.label, self.unit = total, label, unit
-        self.start = self.last = time.time()
-        self.done0 = None
-
-    def update(self, done: int, extra: str = "", force: bool = False):
-        now = time.time()
-        if self.done0 is None:
-            self.done0 = done  # resumed runs: the rate counts only this process's work
-        if not force and now - self.last < 1.0 and done < self.total:
-            return
-        self.last = now
-        rate = (done - self.done0) / max(now - self.start, 1e-9)
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 1e6 else "?"
-        print(f"\r{self.label} {done}/{self.total} ({100 * done / max(self.total, 1):.0f}%) "
-              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr,
-              flush=True)
-        if done >= self.total:
-            print(file=sys.stderr, flush=True)
-
-
 # --------------------------------------------------------------------------------------------------
 # The dataset format (appendix 'Dataset'): OUT/<domain>/<task>/{arrays .npy, meta.json}
 
@@ -404,113 +347,10 @@ ARRAYS = {  # file -> dtype
 }
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 24), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def atomic_write(path, write) -> None:
-    """Write a file so that a kill mid-write leaves the old file (or none), never a torn one:
-    `write(tmp)` writes a temporary file beside `path`, which is then renamed over it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json(path, obj) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
-
-
-def read_json(path) -> dict:
-    """A JSON file of a run or dataset; a torn or invalid one is one UserError naming it."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file "
-                        "was edited: remove that run folder and run it again")
-
-
-def read_jsonl(path, upto: int | None = None) -> list[dict]:
-    """The records of a .jsonl file (metrics.jsonl; none if it is missing). A torn last line (a run
-    killed mid-write) is dropped, a bad line before it is a corrupt file; `upto`: only the records
-    of steps up to it (a resumed run drops what it logged after its checkpoint)."""
-    lines = Path(path).read_text().splitlines() if Path(path).exists() else []
-    records = []
-    for i, line in enumerate(lines):
-        try:
-            records.append(json.loads(line))
-        except ValueError:
-            if i < len(lines) - 1:
-                raise UserError(f"{path}: corrupt JSON on line {i + 1}; remove that run folder "
-                                "and run it again")
-    return [r for r in records if upto is None or r["step"] <= upto]
-
-
-def last_evaluation(run) -> dict | None:
-    """A run folder's latest evaluation, {"step", "aggregate", "tasks"}, from its metrics.jsonl (the
-    one place an evaluation is stored); None before the first."""
-    evals = [r for r in read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
-    if not evals:
-        return None
-    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
-
-
-def read_checkpoint(path, device="cpu") -> dict:
-    """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such checkpoint")
-    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
-        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or "
-                        "foreign file; make it again with the stage that wrote it")
-
-
-def task_score(task: str, result: dict) -> float:
-    """The paper's per-task measure of one evaluated task: the success rate on Meta-World, the
-    normalized score (paper constants) of its mean return on DMControl."""
-    if domain_of(task) == "metaworld":
-        return result["success_rate"]
-    return normalized_score(task, result["return"])
-
-
-def aggregate_scores(per_task: dict) -> dict:
-    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's 'Mean
-    Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
-    normalized score."""
-    mw = [r for t, r in per_task.items() if domain_of(t) == "metaworld"]
-    dmc = [task_score(t, r) for t, r in per_task.items() if domain_of(t) == "dmcontrol"]
-    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
-    if mw:
-        agg["metaworld_success_rate"] = float(np.mean([r["success_rate"] for r in mw]))
-        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in mw]))
-    if dmc:
-        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
-    return agg
-
-
 def episode_stats(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
     """Per-episode returns from the flat reward array (one vectorized pass)."""
     csum = np.concatenate([[0.0], np.cumsum(rewards, dtype=np.float64)])
     return csum[episode_ends] - csum[np.concatenate([[0], episode_ends[:-1]])]
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process `pid` still runs (its temporary dataset folder may still be written)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:   # alive, owned by another user
-        pass
-    return True
 
 
 def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
@@ -653,6 +493,9 @@ def load_dataset(path, verify: bool = True) -> Dataset:
     return Dataset(path, meta, arrays)
 
 
+# --------------------------------------------------------------------------------------------------
+# The paper's metrics (appendix 'Environments'): success rate, data-normalized score
+
 def normalized_score(task: str, score: float) -> float:
     """DMControl's data-normalized score with the paper's constants (appendix 'Environments'):
     (score - random) / (authors' data mean - random), the same for every dataset."""
@@ -666,6 +509,29 @@ def own_data_score(task: str, score: float, meta: dict) -> float | None:
     random = DMC_RANDOM_AND_DATA_MEAN[paper_name(canonical_task(task))][0]
     data_mean = meta["return_mean"]
     return (score - random) / (data_mean - random) if data_mean > random else None
+
+
+def task_score(task: str, result: dict) -> float:
+    """The paper's per-task measure of one evaluated task: the success rate on Meta-World, the
+    normalized score (paper constants) of its mean return on DMControl."""
+    if domain_of(task) == "metaworld":
+        return result["success_rate"]
+    return normalized_score(task, result["return"])
+
+
+def aggregate_scores(per_task: dict) -> dict:
+    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's 'Mean
+    Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
+    normalized score."""
+    mw = [r for t, r in per_task.items() if domain_of(t) == "metaworld"]
+    dmc = [task_score(t, r) for t, r in per_task.items() if domain_of(t) == "dmcontrol"]
+    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
+    if mw:
+        agg["metaworld_success_rate"] = float(np.mean([r["success_rate"] for r in mw]))
+        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in mw]))
+    if dmc:
+        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
+    return agg
 
 
 # --------------------------------------------------------------------------------------------------
@@ -891,10 +757,10 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
     prog, t0 = Progress(steps, label), time.time()
     start = state["step"] if state else 0
     res = sac.train(RawObs(make_env(task, seed)), steps, cfg, seed,
-                      progress=lambda t, s: prog.update(t, f"episode return {s['return']:.1f}"),
-                      eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
-                      eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
-                      on_checkpoint=on_checkpoint, act_dim=spec.act_dim)
+                    progress=lambda t, s: prog.update(t, f"episode return {s['return']:.1f}"),
+                    eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
+                    eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
+                    on_checkpoint=on_checkpoint, act_dim=spec.act_dim)
     wall = time.time() - t0
     phases = max(steps - max(start, cfg.learning_starts), 0) // cfg.update_every
     updates = phases * cfg.gradient_steps
@@ -909,8 +775,8 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
 
 
 # --------------------------------------------------------------------------------------------------
-# DMControl experts. The paper's data is SAC's replay buffer after 1M steps, about 15 CPU-hours a
-# task here. Instead, SAC trains once per task until its deterministic return passes the authors'
+# DMControl experts. The paper's data is SAC's replay buffer after 1M steps, many CPU-hours a task.
+# Instead, SAC trains once per task until its deterministic return passes the authors'
 # data mean, its actor ships in experts/ (fp16, weights only), and `--policy expert` rolls it out
 # under the scripted collector's noise schedule: a task's dataset in seconds, the same on any CPU.
 
@@ -1007,18 +873,17 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
         atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
 
     res = sac.train(RawObs(make_env(task, seed)), max_steps, cfg, seed,
-                      progress=lambda t, s: prog.update(
-                          t, f"return {s['return']:.0f}, best eval {best['return']:.0f} "
-                             f"(target {target:.0f})"),
-                      eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
-                      eval_episodes=eval_episodes, state=state, checkpoint_every=50_000,
-                      on_checkpoint=on_checkpoint, act_dim=spec.act_dim, on_eval=on_eval)
+                    progress=lambda t, s: prog.update(
+                        t, f"return {s['return']:.0f}, best eval {best['return']:.0f} "
+                           f"(target {target:.0f})"),
+                    eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
+                    eval_episodes=eval_episodes, state=state, checkpoint_every=50_000,
+                    on_checkpoint=on_checkpoint, act_dim=spec.act_dim, on_eval=on_eval)
     cpu_s = time.process_time() - cpu0
     # the shipped (fp16) actor, on episodes neither training nor its evaluations saw
     Path(root).mkdir(parents=True, exist_ok=True)
-    expert, env, rets = None, make_env(task, seed + 20_000), []
     os.replace(best_file, expert_path(task, root))
-    expert = Expert(task, root)
+    expert, env, rets = Expert(task, root), make_env(task, seed + 20_000), []
     for _ in range(final_episodes):
         obs, done, ret = env.reset()[0], False, 0.0
         while not done:
@@ -1127,6 +992,148 @@ def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
 
 
 # --------------------------------------------------------------------------------------------------
+# Plumbing every stage imports: one-line errors, the argument parser, atomic files, progress
+
+class UserError(Exception):
+    """Bad input. The scripts print it as one line, without a traceback, and exit with code 2."""
+
+
+def run_main(main) -> None:
+    """Run a stage's `main()`; bad input ends as one clear line instead of a traceback."""
+    try:
+        main()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose own errors (an unknown flag, a non-number) are one UserError line too."""
+
+    def error(self, message):
+        raise UserError(f"{message} (see --help)")
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """--help shows every flag's default; a flag whose default is None explains it in its help."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+def bf16_available(device: torch.device) -> bool:
+    """Whether bf16 is native here: a GPU that supports it, or a CPU with AMX or AVX512-BF16.
+    Elsewhere a CPU emulates bf16, several times slower than fp32, so every stage runs fp32."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
+                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+class Progress:
+    def __init__(self, total: int, label: str = "", unit: str = "steps"):
+        self.total, self.label, self.unit = total, label, unit
+        self.start = self.last = time.time()
+        self.done0 = None
+
+    def update(self, done: int, extra: str = "", force: bool = False):
+        now = time.time()
+        if self.done0 is None:
+            self.done0 = done  # resumed runs: the rate counts only this process's work
+        if not force and now - self.last < 1.0 and done < self.total:
+            return
+        self.last = now
+        rate = (done - self.done0) / max(now - self.start, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 1e6 else "?"
+        print(f"\r{self.label} {done}/{self.total} ({100 * done / max(self.total, 1):.0f}%) "
+              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr,
+              flush=True)
+        if done >= self.total:
+            print(file=sys.stderr, flush=True)
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def atomic_write(path, write) -> None:
+    """Write a file so that a kill mid-write leaves the old file (or none), never a torn one:
+    `write(tmp)` writes a temporary file beside `path`, which is then renamed over it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json(path, obj) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
+
+
+def read_json(path) -> dict:
+    """A JSON file of a run or dataset; a torn or invalid one is one UserError naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file "
+                        "was edited: remove that run folder and run it again")
+
+
+def read_jsonl(path, upto: int | None = None) -> list[dict]:
+    """The records of a .jsonl file (metrics.jsonl; none if it is missing). A torn last line (a run
+    killed mid-write) is dropped, a bad line before it is a corrupt file; `upto`: only the records
+    of steps up to it (a resumed run drops what it logged after its checkpoint)."""
+    lines = Path(path).read_text().splitlines() if Path(path).exists() else []
+    records = []
+    for i, line in enumerate(lines):
+        try:
+            records.append(json.loads(line))
+        except ValueError:
+            if i < len(lines) - 1:
+                raise UserError(f"{path}: corrupt JSON on line {i + 1}; remove that run folder "
+                                "and run it again")
+    return [r for r in records if upto is None or r["step"] <= upto]
+
+
+def last_evaluation(run) -> dict | None:
+    """A run folder's latest evaluation, {"step", "aggregate", "tasks"}, from its metrics.jsonl (the
+    one place an evaluation is stored); None before the first."""
+    evals = [r for r in read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
+    if not evals:
+        return None
+    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
+
+
+def read_checkpoint(path, device="cpu") -> dict:
+    """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise UserError(f"{path}: no such checkpoint")
+    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
+        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or "
+                        "foreign file; make it again with the stage that wrote it")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` still runs (its temporary dataset folder may still be written)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # alive, owned by another user
+        pass
+    return True
+
+
+# --------------------------------------------------------------------------------------------------
 # The command line
 
 def summary_table(out: Path, tasks: list[str]) -> str:
@@ -1208,7 +1215,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--ckpt-every", type=int, default=10_000,
                    help="sac: save the run's resume state every N steps (0: never)")
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
-                   help="sac: torch.compile the update (~1 min once; about 2x faster after)")
+                   help="sac: torch.compile the update (compiles once; faster after)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
                    help="sac: bf16 matmuls in the hidden layers where the CPU has them natively "
                         "(AMX, AVX512-BF16; elsewhere fp32). They round otherwise than fp32, so "

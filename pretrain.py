@@ -9,8 +9,8 @@ settings of appendix 'Pre-training'; evaluation rolls out every task in its real
     torchrun --standalone --nproc_per_node 4 pretrain.py --preset paper
 
 Writes into --out: `config.json` (stage, run and loop settings, model, tasks), `metrics.jsonl` (one
-JSON object per logged step and per evaluation: per task and aggregated) and `ckpt.pt` (model, optimizer, step, RNG states, config; read it with
-`torch.load(path, weights_only=True)`). `--resume` continues a killed run exactly; SIGTERM (what
+JSON object per logged step and per evaluation: per task and aggregated) and `ckpt.pt` (model,
+optimizer, step, RNG states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues a killed run exactly; SIGTERM (what
 schedulers send before preempting) writes a checkpoint first. Every later stage trains with
 `train`, evaluates with `evaluate` and starts from `load_pretrained`.
 """
@@ -422,8 +422,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
           eval_tasks=None, eval_targets=None, resume: bool = False):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates, writing
     metrics.jsonl (losses and evaluations) and ckpt.pt into the run folder `out`; -> the final
-    evaluation, {"step", "aggregate", "tasks"} (None
-    without one). Every stage trains through here:
+    evaluation, {"step", "aggregate", "tasks"} (None without one). Every stage trains through
+    here:
 
       * freeze parameters before calling: the optimizer gets exactly the trainable ones;
       * method: None (the plain MDDT) or a method of model.py attached to the model, called
@@ -502,7 +502,7 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     model.train()
     with StopSignal(world, device) as stop:
         while step < cfg.steps:
-            # 2) the learning rate of this step (eq.: warm-up, cosine), one global batch
+            # 2) the learning rate of this step (appendix 'Pre-training': warm-up, cosine), a batch
             lr = lr_at(step, cfg)
             for g in optimizer.param_groups:
                 g["lr"] = lr

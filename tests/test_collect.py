@@ -401,3 +401,27 @@ def test_shipped_files_match_the_readme():
     assert sorted(listed) == shipped
     for name, digest in listed.items():
         assert collect.sha256(root / name) == digest, name
+
+
+@pytest.mark.parametrize("task", ["faucet-close-v3", "handle-press-side-v3"])
+def test_holding_expert_ends_in_success(task):
+    """Meta-World's plain scripted experts push on past success (0 of 3 episodes succeed at the last
+    step on these CW10 tasks); holding the success region, every episode ends in it."""
+    plain, _ = collect.collect_scripted(task, 3, 5, 0.0, 0.0, hold=False)
+    held, info = collect.collect_scripted(task, 3, 5, 0.0, 0.0, hold=True)
+    assert plain["success_rate_any"] == 1.0 and plain["success_rate"] == 0.0
+    assert held["success_rate"] == 1.0 and info["hold"] is True
+
+
+def test_meta_and_check_give_success_at_the_last_and_at_any_step(tmp_path, capsys):
+    out = tmp_path / "data"
+    collect.main(["--tasks", "faucet-close", "--episodes", "2", "--noise-start", "0", "--no-hold",
+                  "--seed", "5",
+                  "--out", str(out)])
+    meta = json.loads((out / "metaworld" / "faucet-close-v3" / "meta.json").read_text())
+    assert meta["success_rate"] == 0.0 and meta["success_rate_any"] == 1.0 and not meta["hold"]
+    capsys.readouterr()
+    collect.main(["--check", "--out", str(out)])
+    table = capsys.readouterr().out
+    assert "success (last step) | success (any step)" in table
+    assert "| faucet-close-v3 | 2 | 400 |" in table and "| 0.00 | 1.00 |" in table
