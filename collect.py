@@ -1206,7 +1206,7 @@ def make_parser() -> ArgumentParser:
                    "data/<preset>)")
     p.add_argument("--episodes", type=int,
                    help="scripted, expert, random: episodes per task (default: 100 on Meta-World, "
-                   "50 on DMControl, whose episodes are 5x longer)")
+                   "20 on DMControl, whose episodes are 5x longer: 20K transitions a task)")
     p.add_argument("--steps", type=int, help="sac: environment steps per task (default: the "
                    "preset's)")
     p.add_argument("--eval-every", type=int, default=10_000,
@@ -1306,7 +1306,7 @@ def main(argv=None):
                                      args.eval_every, args.eval_episodes, args.ckpt_every,
                                      args.compile, args.bf16)
         else:
-            episodes = args.episodes or (100 if spec.domain == "metaworld" else 50)
+            episodes = args.episodes or (100 if spec.domain == "metaworld" else 20)
             prog = Progress(episodes * spec.max_steps, label)
             noise = (args.noise_start, args.noise_end, args.noise_frac)
             if policy == "random":

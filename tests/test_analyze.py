@@ -161,11 +161,12 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
            "final": float(matrix[-1].mean()), "forgetting": dict(zip(tasks, forgetting.tolist())),
            "mean_forgetting": float(forgetting.mean()), "mean_return": float(returns[-1].mean()),
            "trainable_params": 10, "trainable_fraction": 0.01, "wall_s": 1.0}
-    if retention:
-        res["pretrain_before"] = dict(mean_return=900.0, metaworld_success_rate=0.6,
-                                      dmcontrol_normalized_score=0.9)
-        res["pretrain_after"] = dict(mean_return=500.0, metaworld_success_rate=0.3,
-                                     dmcontrol_normalized_score=0.5)
+    if retention:   # the pre-training tasks scored before (beside the runs) and after
+        for path, success, score in ((run.parent / "pretrain_before.json", 0.6, 0.9),
+                                     (run / "pretrain_after.json", 0.3, 0.5)):
+            tasks_ev = {"reach-v3": result("reach-v3", success), DMC[0]: result(DMC[0], score)}
+            tasks_ev["reach-v3"]["success_rate_any"] = 1.0
+            path.write_text(json.dumps({"aggregate": {}, "tasks": tasks_ev}))
     (run / "results.json").write_text(json.dumps(res))
 
 

@@ -246,9 +246,25 @@ SMALL = dict(hidden=32, compile=False, update_every=5, gradient_steps=5, batch_s
              learning_starts=50)
 
 
+def test_on_eval_ends_the_run_at_the_next_episode_boundary():
+    """--train-experts' early stop: on_eval returning True after the evaluation at step 100 ends
+    the run at the first episode end after it, with the whole buffer up to there."""
+    calls = []
+
+    def stop_at_100(step, ret, agent):
+        calls.append(step)
+        return step >= 100
+
+    out = S.train(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1, eval_env=ToyEnv(1),
+                  eval_every=50, eval_episodes=1, on_eval=stop_at_100)
+    ends = out["episode_ends"]
+    assert calls == [50, 100] and 100 <= ends[-1] < 140 and ends[-1] == len(out["rewards"])
+    assert out["state"]["step"] == ends[-1] and len(out["curve"]) == 2
+
+
 def test_collect_returns_the_whole_buffer_as_episodes():
     out = S.train(ToyEnv(0), 500, S.SACConfig(**SMALL), seed=0, act_dim=1,
-                        eval_env=ToyEnv(1), eval_every=250, eval_episodes=2)
+                  eval_env=ToyEnv(1), eval_every=250, eval_episodes=2)
     n = len(out["rewards"])
     ends = out["episode_ends"]
     assert n == 500 and out["observations"].shape == (500, 2) and out["actions"].shape == (500, 1)
