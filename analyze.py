@@ -8,9 +8,9 @@
 A pure reader of run folders. Every run under --runs is found by its `config.json`, whose "stage"
 says which script wrote it (pretrain, finetune, continual), not by where it lies: seeds and
 ablations live in folders of their own choosing. Only JSON is read (config.json, results.json,
-done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint. An unfinished run or a
-missing part is reported one line each and left out; a corrupt JSON file stops the analysis with
-one line naming it.
+done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint. An
+unfinished run or a missing part is reported one line each and left out; a corrupt JSON file stops
+the analysis with one line naming it.
 
 Writes into --out, as Markdown and CSV: `pretrain`, `pretrain_per_task`, `single_task`,
 `single_task_per_task`, `continual`, `continual_per_task`, `ablations`, `sac_collection` (--data);
@@ -364,12 +364,7 @@ def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> li
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
     tasks = res["tasks"]
     labels = label_of(cfg, usual, tasks)
-    # the performance matrix from each task's evaluation, in the paper's metrics (row i: after
-    # training on task i), and the same in returns: what success rates of 0 hide
-    evals = [collect.last_evaluation(run / f"{i + 1:02d}-{t}")["tasks"]
-             for i, t in enumerate(tasks)]
-    matrix = np.array([[collect.task_score(t, ev[t]) for t in tasks] for ev in evals])
-    returns = np.array([[ev[t]["return"] for t in tasks] for ev in evals])
+    matrix, returns = collect.performance_matrix(run, tasks)   # and in returns: what 0s hide
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
                         scores=dict(zip(tasks, map(or_nan, matrix[-1]))),

@@ -520,8 +520,8 @@ def task_score(task: str, result: dict) -> float:
 
 
 def aggregate_scores(per_task: dict) -> dict:
-    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's 'Mean
-    Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
+    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's
+    'Mean Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
     normalized score."""
     mw = [r for t, r in per_task.items() if domain_of(t) == "metaworld"]
     dmc = [task_score(t, r) for t, r in per_task.items() if domain_of(t) == "dmcontrol"]
@@ -604,13 +604,13 @@ class HoldingExpert:
         self.expert, self.hold, self.at, self.grip = ENV_POLICY_MAP[name](), hold, None, 0.0
 
     def act(self, obs: np.ndarray, success: bool) -> np.ndarray:
-        a = self.expert.get_action(obs[:39].astype(np.float64))
         if not (self.hold and success):
             self.at = None
-            return a
+            return self.expert.get_action(obs[:39].astype(np.float64))
         hand, before = obs[:3], obs[18:21]   # the observation holds the previous frame's too
         if self.at is None:
-            self.at, self.grip = hand.copy(), a[3]
+            self.at = hand.copy()
+            self.grip = self.expert.get_action(obs[:39].astype(np.float64))[3]
         kp, kd = HOLD_GAINS
         return np.append(np.clip(kp * (self.at - hand) - kd * (hand - before), -1, 1), self.grip)
 
@@ -631,7 +631,7 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
     def policy(obs, ep, success):
-        a = expert.act(obs, success)   # (every step: the expert keeps its state)
+        a = expert.act(obs, success)   # every step: a random one may end or begin a hold
         return rng.uniform(-1, 1, spec.act_dim) if rng.random() < eps[ep] else a
 
     data = rollout(task, episodes, seed, policy, progress)
@@ -799,7 +799,7 @@ def expert_path(task: str, root: Path = EXPERTS) -> Path:
 def save_expert(path: Path, task: str, agent: SAC) -> None:
     cfg = agent.cfg
     atomic_write(path, lambda tmp: torch.save({
-        "task": task, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,
+        "task": task,
         "sac": {k: getattr(cfg, k) for k in ("hidden", "n_hidden", "ln_act", "leaky_slope")},
         "actor": {k: v.half() for k, v in agent.actor.items()}}, tmp))
 
@@ -883,19 +883,16 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
     # the shipped (fp16) actor, on episodes neither training nor its evaluations saw
     Path(root).mkdir(parents=True, exist_ok=True)
     os.replace(best_file, expert_path(task, root))
-    expert, env, rets = Expert(task, root), make_env(task, seed + 20_000), []
-    for _ in range(final_episodes):
-        obs, done, ret = env.reset()[0], False, 0.0
-        while not done:
-            obs, r, term, trunc, _ = env.step(expert.act(obs[spec.index]))
-            ret, done = ret + r, term or trunc
-        rets.append(ret)
+    expert = Expert(task, root)
+    final = rollout(task, final_episodes, seed + 20_000,
+                    lambda obs, ep, success: expert.act(obs[spec.index]))
+    rets = episode_stats(final["rewards"], final["episode_ends"])
     info = {"task": task, "seed": seed, "steps": int(res["state"]["step"]),
             "best_eval_step": best["step"], "best_eval_return": best["return"],
             "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
             "final_episodes": final_episodes, "target": target, "paper_random": random,
             "paper_data_mean": data_mean, "cpu_s": round(cpu_s, 1), "sac": asdict(cfg),
-            "eval_curve": res["curve"], "sha256": sha256(expert_path(task, root))}
+            "eval_curve": res["curve"]}
     write_json(Path(root) / f"{task}.json", info)
     shutil.rmtree(partial, ignore_errors=True)
     return info
@@ -1109,6 +1106,14 @@ def last_evaluation(run) -> dict | None:
     if not evals:
         return None
     return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
+
+
+def performance_matrix(run, tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A continual run's performance matrix (row i: every task scored after training on task i,
+    the paper's metrics) and the same in returns, from each task's evaluation in run/NN-<task>/."""
+    evals = [last_evaluation(Path(run) / f"{i + 1:02d}-{t}")["tasks"] for i, t in enumerate(tasks)]
+    return (np.array([[task_score(t, ev[t]) for t in tasks] for ev in evals]),
+            np.array([[ev[t]["return"] for t in tasks] for ev in evals]))
 
 
 def read_checkpoint(path, device="cpu") -> dict:

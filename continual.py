@@ -45,7 +45,8 @@ QUERY_LAYERS = ("embedding", "first", "middle", "last")
 
 @dataclass
 class ContinualConfig(finetune.AdaptConfig):
-    """Continual fine-tuning's settings beside the shared ones (appendix 'Continual Fine-Tuning')."""
+    """Continual fine-tuning's settings beside the shared ones (appendix 'Continual
+    Fine-Tuning')."""
     eval_every: int = flag(50_000, "evaluate every task of the sequence every N updates (0: at the "
                                    "end of each task only)", low=0)
     pool_size: int | None = flag(None, "keys in the pool (default: 30 for L2M, 100 for L2P)", low=1)
@@ -192,32 +193,31 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
         train_identity_keys(net, learner, s, cfg, out / "00-identity-keys")
     # The continual loop (section 2.2): train on task i, evaluate every task of the sequence (row i
     # of the performance matrix), end the task (the pool's counts, EWC's Fisher), keep the state.
-    matrix, t_seq, trained = [], time.time(), 0
+    t_seq, trained = time.time(), 0
     for i, task in enumerate(tasks):
         sub = out / f"{i + 1:02d}-{task}"
         if not (sub / "done.json").exists():
             loop = finetune.loop_config(cfg, s.lr, cfg.steps)
-            ev = pretrain.train(net, learner, {task: s.datasets[task]}, loop, sub,
-                                eval_tasks=tasks, eval_targets=s.datasets,
-                                resume=(sub / "ckpt.pt").exists())
+            pretrain.train(net, learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
+                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists())
             end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
             save_state(net, sub / "state.pt")
-            row = [collect.task_score(t, ev["tasks"][t]) for t in tasks]
-            collect.write_json(sub / "done.json", {"row": row})   # the task ended: its marker
+            collect.write_json(sub / "done.json", {"task": task})   # the task ended: its marker
             trained += 1
         elif i + 1 == len(tasks) or not (out / f"{i + 2:02d}-{tasks[i + 1]}").joinpath(
                 "done.json").exists():
             load_state(net, sub)   # the last finished task: model, pool and anchor continue here
-        matrix.append(collect.read_json(sub / "done.json")["row"])
+        ev = collect.last_evaluation(sub)["tasks"]   # row i of the performance matrix
+        row = [collect.task_score(t, ev[t]) for t in tasks]
         left = len(tasks) - i - 1
         eta = (time.time() - t_seq) / trained * left if trained and left else None
-        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in matrix[-1])
+        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in row)
               + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
               file=sys.stderr)
     # The paper's metrics: the final average and forgetting; the pre-training tasks after
-    m = np.array(matrix, float)
+    m = collect.performance_matrix(out, tasks)[0]
     last = collect.last_evaluation(out / f"{len(tasks):02d}-{tasks[-1]}")
-    results.update(matrix=matrix, final=float(m[-1].mean()),
+    results.update(matrix=m.tolist(), final=float(m[-1].mean()),
                    forgetting=dict(zip(tasks, forgetting(m).tolist())),
                    mean_forgetting=float(forgetting(m).mean()),
                    mean_return=last["aggregate"]["mean_return"], trainable_params=s.trainable,

@@ -152,7 +152,7 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
         sub.mkdir()
         ev = {"aggregate": {"mean_return": float(returns[i].mean())},
               "tasks": {u: result(u, matrix[i, j], returns[i, j]) for j, u in enumerate(tasks)}}
-        (sub / "done.json").write_text(json.dumps({"row": matrix[i].tolist()}))
+        (sub / "done.json").write_text(json.dumps({"task": t}))
         write_metrics(sub, {i + 1: ev})
     if not finished:
         return
