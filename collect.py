@@ -519,6 +519,17 @@ def task_score(task: str, result: dict) -> float:
     return normalized_score(task, result["return"])
 
 
+def key_shares(counts) -> dict:
+    """Selection counts per key (K,) -> {key index: its share}, largest first, shares >= 0.005
+    (rounded to 3 digits): which keys of a pool a task used."""
+    counts = np.asarray(counts, float)
+    total = counts.sum()
+    if total == 0:
+        return {}
+    order = np.argsort(-counts, kind="stable")
+    return {str(k): round(float(counts[k] / total), 3) for k in order if counts[k] / total >= 0.005}
+
+
 def aggregate_scores(per_task: dict) -> dict:
     """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's
     'Mean Reward'), and per domain the mean success rate (last step; any step beside it) or the mean

@@ -63,6 +63,15 @@ class ContinualConfig(finetune.AdaptConfig):
                                   "(appendix 'EWC Hyper-Parameter Search')", low=0.0)
     fisher_batches: int = flag(10, "minibatches whose squared gradients estimate EWC's Fisher (the "
                                    "authors' 10)", low=1)
+    fisher_batch_size: int = flag(256, "sequences per Fisher minibatch (the authors': the paper's "
+                                       "batch, 256; the Fisher's scale, and so lambda's, depends "
+                                       "on it)", low=1)
+    fisher_penalty: bool = flag(True, "EWC's Fisher from the gradient of the loss with the "
+                                      "previous task's penalty in it, as the authors' "
+                                      "(--no-fisher-penalty: the action loss alone)")
+    reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
+                                        "the sequence, reset_optim_on_switch=False: its moments "
+                                        "carry over a task switch)")
     identity_keys: int = flag(0, "L2M: extra keys meaning 'no modulation', trained on the "
                                  "pre-training data first "
                                  "(section 3.3's task-agnostic retention: 100)", low=0)
@@ -72,7 +81,7 @@ class ContinualConfig(finetune.AdaptConfig):
 
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
-                 identity_steps=20),
+                 fisher_batch_size=32, identity_steps=20),
     # 0.25% of the paper's samples per task (1000 x 64 against 100K x 256): 20x its learning rates
     "small": dict(steps=1000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
                   identity_steps=1000, lr_scale=20.0),
@@ -108,9 +117,12 @@ class EWC(nn.Module):
         return {}, {"loss": self.active * self.lam * penalty}
 
     def consolidate(self, net: M.MDDT, dataset, batches: int, batch_size: int, device,
-                    seed) -> None:
+                    seed, with_penalty: bool = True) -> None:
         """End of a task: this task's Fisher replaces the last one, the anchor moves to the current
-        parameters. `seed` fixes the Fisher's batches (and dropout), so a resumed run is exact."""
+        parameters. The Fisher is the mean squared gradient of the training loss, as the authors'
+        (with_penalty: the action loss plus this module's penalty of the previous task, zero
+        after the first). `seed` fixes the Fisher's batches (and dropout), so a resumed run is
+        exact."""
         if self.use_fisher:
             rng = np.random.default_rng(seed)
             torch.manual_seed(seed)
@@ -119,7 +131,10 @@ class EWC(nn.Module):
             for _ in range(batches):
                 mb = pretrain.to_tensors(dataset.sample(batch_size, net.cfg.context, rng), device)
                 net.zero_grad(set_to_none=True)
-                net.loss(net(**mb), mb["actions"], mb["act_mask"]).backward()
+                loss = net.loss(net(**mb), mb["actions"], mb["act_mask"])
+                if with_penalty:   # the anchor and Fisher are still the previous task's here
+                    loss = loss + self(net, mb)[1]["loss"]
+                loss.backward()
                 for f, k in zip(fisher, self.names):
                     f += net.get_parameter(k).grad.detach() ** 2 / batches
             net.zero_grad(set_to_none=True)
@@ -173,8 +188,13 @@ def identity_keys_only(pool):
     return lambda model, batch, task: pool(model, batch, task, among="identity")
 
 
-def save_state(net, path: Path) -> None:
-    collect.atomic_write(path, lambda tmp: torch.save(net.state_dict(), tmp))
+def save_state(net, optimizer, sub: Path) -> None:
+    """The state a task leaves to the next: the model with its pool or anchor (state.pt), and the
+    sequence's optimizer (optimizer.pt)."""
+    if optimizer is not None:
+        collect.atomic_write(sub / "optimizer.pt",
+                             lambda tmp: torch.save(optimizer.state_dict(), tmp))
+    collect.atomic_write(sub / "state.pt", lambda tmp: torch.save(net.state_dict(), tmp))
 
 
 def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
@@ -193,20 +213,27 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
         train_identity_keys(net, learner, s, cfg, out / "00-identity-keys")
     # The continual loop (section 2.2): train on task i, evaluate every task of the sequence (row i
     # of the performance matrix), end the task (the pool's counts, EWC's Fisher), keep the state.
+    # One AdamW for the whole sequence, as the authors' (reset_optim_on_switch=False): its moments
+    # carry over each switch and keep moving the last task's parameters for a while.
+    loop = finetune.loop_config(cfg, s.lr, cfg.steps)
+    optimizer = None if cfg.reset_optimizer else net.to(s.device).configure_optimizer(
+        loop.weight_decay, loop.lr, (loop.beta1, loop.beta2))
     t_seq, trained = time.time(), 0
     for i, task in enumerate(tasks):
         sub = out / f"{i + 1:02d}-{task}"
         if not (sub / "done.json").exists():
-            loop = finetune.loop_config(cfg, s.lr, cfg.steps)
             pretrain.train(net, learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
-                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists())
-            end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
-            save_state(net, sub / "state.pt")
-            collect.write_json(sub / "done.json", {"task": task})   # the task ended: its marker
+                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
+                           optimizer=optimizer)
+            keys = end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
+            save_state(net, optimizer, sub)
+            # the task ended: its marker, with the keys it selected while training
+            collect.write_json(sub / "done.json", {"task": task, **keys})
             trained += 1
         elif i + 1 == len(tasks) or not (out / f"{i + 2:02d}-{tasks[i + 1]}").joinpath(
                 "done.json").exists():
-            load_state(net, sub)   # the last finished task: model, pool and anchor continue here
+            # the last finished task: model, pool, anchor and optimizer continue from here
+            load_state(net, optimizer, sub)
         ev = collect.last_evaluation(sub)["tasks"]   # row i of the performance matrix
         row = [collect.task_score(t, ev[t]) for t in tasks]
         left = len(tasks) - i - 1
@@ -222,6 +249,16 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                    mean_forgetting=float(forgetting(m).mean()),
                    mean_return=last["aggregate"]["mean_return"], trainable_params=s.trainable,
                    trainable_fraction=s.trainable / s.total)
+    # a pool's keys per task (key -> share): while training on it, and acting after the last task
+    keys = {t: {"trained": collect.read_json(out / f"{i + 1:02d}-{t}" / "done.json").get(
+                    "keys_trained", {}), "acting": last["tasks"][t].get("keys", {})}
+            for i, t in enumerate(tasks)}
+    if any(k["trained"] or k["acting"] for k in keys.values()):
+        results["keys"] = keys
+        top = lambda shares: ", ".join(f"{k} ({v:.2f})" for k, v in list(shares.items())[:3])
+        for t, k in keys.items():
+            print(f"keys of {t}: training {top(k['trained']) or '-'}; acting {top(k['acting'])}",
+                  file=sys.stderr)
     if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
         ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
                                cfg.seed + 20_000, s.device, s.bf16,
@@ -234,13 +271,20 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     return results
 
 
-def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> None:
+def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> dict:
     """What a method does when a task ends: the pools count their selections into eq. 3's penalty,
-    EWC computes this task's Fisher and moves its anchor."""
+    EWC computes this task's Fisher and moves its anchor. -> {"keys_trained": key -> its share of
+    this task's selections while training} for a pool, else {}."""
+    keys = {}
     if hasattr(learner, "freeze_counts"):
+        if getattr(learner, "keys", None) is not None:   # L2M-oracle has no keys to select
+            n = (learner.counts - learner.frozen)[~learner.identity]   # this task's selections
+            keys = {"keys_trained": collect.key_shares(n.cpu().numpy())}
         learner.freeze_counts()
     if isinstance(learner, EWC):
-        learner.consolidate(net, dataset, cfg.fisher_batches, cfg.batch_size, device, seed=seed)
+        learner.consolidate(net, dataset, cfg.fisher_batches, cfg.fisher_batch_size, device,
+                            seed=seed, with_penalty=cfg.fisher_penalty)
+    return keys
 
 
 class Setup(NamedTuple):
@@ -263,7 +307,7 @@ def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, pre
     """The inputs (datasets, base model, pre-training data if needed), the run's identity (reuse a
     finished run of it, continue a killed one, refuse any other), the method attached."""
     datasets = pretrain.load_datasets(tasks, data, preset=preset)
-    net = pretrain.load_pretrained(pretrained)
+    net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
     for t in tasks:
         finetune.check_task_fits(net, t)
     identity = cfg.identity_keys if method == "l2m" else 0
@@ -321,15 +365,20 @@ def train_identity_keys(net, learner, s: Setup, cfg: ContinualConfig, sub: Path)
         loop = finetune.loop_config(cfg, s.lr, cfg.identity_steps or cfg.steps, evaluate=False)
         pretrain.train(net, identity_keys_only(learner), s.pre_data, loop, sub,
                        resume=(sub / "ckpt.pt").exists())
-        save_state(net, sub / "state.pt")
+        save_state(net, None, sub)
     net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
 
 
-def load_state(net, sub: Path) -> None:
-    if not (sub / "state.pt").exists():
-        raise collect.UserError(f"{sub}: done.json without state.pt (a run copied without its .pt "
-                                f"files) cannot continue; remove {sub.parent} to rerun it")
+def load_state(net, optimizer, sub: Path) -> None:
+    files = ["state.pt"] + (["optimizer.pt"] if optimizer is not None else [])
+    missing = [f for f in files if not (sub / f).exists()]
+    if missing:
+        raise collect.UserError(f"{sub}: done.json without {' and '.join(missing)} (a run copied "
+                                f"without its .pt files) cannot continue; remove {sub.parent} to "
+                                "rerun it")
     net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
+    if optimizer is not None:
+        optimizer.load_state_dict(torch.load(sub / "optimizer.pt", weights_only=True))
 
 
 def main(argv=None):
@@ -343,7 +392,8 @@ def main(argv=None):
     p.add_argument("--eval-pretrain", action="store_true",
                    help="also score the pre-training tasks before and after (retention)")
     pretrain.add_config_flags(p, ContinualConfig, PRESETS,
-                              types={"lr": float, "pool_size": int, "identity_steps": int},
+                              types={"lr": float, "pool_size": int, "identity_steps": int,
+                                     "dropout": float, "history_drop": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]

@@ -62,6 +62,12 @@ class AdaptConfig:
                                    "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     lora_rank: int = flag(8, "LoRA rank r (eq. 1), single-task or in L2M's pool", low=1)
+    # unset, both come from the base's config: the small base trains with dropout 0 and history
+    # dropout 0.5, the paper's with dropout 0.2 and no history dropout
+    dropout: float | None = flag(None, "dropout in the trunk while adapting (default: the base's; "
+                                       "small 0, paper 0.2)", low=0.0)
+    history_drop: float | None = flag(None, "history dropout while adapting (default: the base's; "
+                                            "small 0.5, paper 0)", low=0.0)
     bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
     seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
                      low=0)
@@ -70,8 +76,10 @@ class AdaptConfig:
 @dataclass
 class FinetuneConfig(AdaptConfig):
     """Single-task fine-tuning's settings beside the shared ones."""
-    lora_targets: str = flag("q,v,fc", "the layers LoRA modulates: q, k, v, proj, fc, mlp_proj "
-                                       "(section 2.2: query, value and the MLP)")
+    lora_targets: str = flag("q,v,fc", "what LoRA modulates: q, k, v, proj, mlp_proj (those "
+                                       "layers' weights), fc (the MLP's activation: mlp.fc's "
+                                       "output, 4d -> 4d, as the authors), fc_weight (mlp.fc's "
+                                       "weight, d -> 4d). Section 2.2: query, value and the MLP")
     prompt_length: int = flag(25, "tokens of prompt- and prefix-tuning's prompt", low=1)
     prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
     adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
@@ -213,11 +221,12 @@ def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
     return net
 
 
-def base_model(method: str, pretrained: str, datasets: dict) -> tuple[M.MDDT, str | None]:
+def base_model(method: str, pretrained: str, datasets: dict,
+               cfg: FinetuneConfig) -> tuple[M.MDDT, str | None]:
     """(the model a run starts from, the sha256 of the weights it inherits). ft-mt-scratch: the
     pre-trained architecture with fresh weights (its state scale from the fine-tuning data, if the
     base standardises states), so no sha."""
-    net = pretrain.load_pretrained(pretrained)
+    net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
     if method != "ft-mt-scratch":
         return net, collect.sha256(pretrained)
     fresh = M.MDDT(net.cfg)
@@ -235,7 +244,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
     # 1) inputs: datasets, the base model, the method (seeded: its initial parameters)
     datasets = pretrain.load_datasets(tasks, data, preset=preset)
     torch.manual_seed(cfg.seed)
-    net, base_sha = base_model(method, pretrained, datasets)
+    net, base_sha = base_model(method, pretrained, datasets, cfg)
     for t in tasks:
         check_task_fits(net, t)
     peft = prepare(method, net, cfg)
@@ -318,7 +327,7 @@ def main(argv=None):
     add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
     p.add_argument("--count-params", action="store_true",
                    help="print trainable parameters as JSON and exit")
-    pretrain.add_config_flags(p, FinetuneConfig, PRESETS, types={"lr": float})
+    pretrain.add_config_flags(p, FinetuneConfig, PRESETS, types={"lr": float, "dropout": float, "history_drop": float})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]

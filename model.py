@@ -436,9 +436,10 @@ class MDDT(nn.Module):
         return (out, torch.stack(logits, 1)) if return_logits else out
 
 
-def from_checkpoint(ckpt: dict) -> MDDT:
-    """The MDDT of a checkpoint dict (pretrain.py's ckpt.pt or its bf16 export), in fp32."""
-    model = MDDT(Config(**ckpt["config"]["model"]))
+def from_checkpoint(ckpt: dict, **overrides) -> MDDT:
+    """The MDDT of a checkpoint dict (pretrain.py's ckpt.pt or its bf16 export), in fp32.
+    overrides: Config fields that hold no weights (dropout, history_drop) to change."""
+    model = MDDT(Config(**{**ckpt["config"]["model"], **overrides}))
     model.load_state_dict({k: v.float() for k, v in ckpt["model"].items()})
     return model
 
@@ -460,8 +461,14 @@ def n_params(model_or_cfg):
 # the right part of the model.
 # Every method here is position-wise or prepends fixed keys and values, so act's KV cache is exact.
 
-LORA_TARGETS = {"q": "attn.q", "k": "attn.k", "v": "attn.v", "proj": "attn.proj",  # -> layer
-                "fc": "mlp.fc", "mlp_proj": "mlp.proj"}
+# LoRA target -> (the layer it hooks, A's fan-in and B's fan-out in units of d, where it adds)
+LORA_TARGETS = {"q": ("attn.q", 1, 1, "weight"), "k": ("attn.k", 1, 1, "weight"),
+                "v": ("attn.v", 1, 1, "weight"), "proj": ("attn.proj", 1, 1, "weight"),
+                # the paper's 'activation in the feed-forward block', as the authors' MLP: a 4d -> 4d
+                # modulation of mlp.fc's output, before the GELU
+                "fc": ("mlp.fc", 4, 4, "output"),
+                "fc_weight": ("mlp.fc", 1, 4, "weight"),   # classic LoRA on mlp.fc's weight
+                "mlp_proj": ("mlp.proj", 4, 1, "weight")}
 
 
 def lora_hook(A, B):
@@ -469,6 +476,14 @@ def lora_hook(A, B):
     B (r, out) shared by all samples, or per sample A (Bsz, in, r), B (Bsz, r, out); fold the
     scale alpha / r into B."""
     return lambda layer, x: F.linear(x, layer.weight, layer.bias) + (x @ A) @ B
+
+
+def lora_output_hook(A, B):
+    """LoRA on a layer's output h = W x + b: h + (h A) B (A, B as lora_hook's, in = out)."""
+    def hook(layer, x):
+        h = F.linear(x, layer.weight, layer.bias)
+        return h + (h @ A) @ B
+    return hook
 
 
 def scale_output(s):  # (IA)3 on keys and values
@@ -483,10 +498,10 @@ class LoRA(nn.Module):
     """LoRA (Hu et al. 2021, eq. 1) of rank r on `targets` in every block, scaled by alpha / r.
 
     n sets of matrices: 1 for single-task fine-tuning, one per key in the L2M pool (pooled=True).
-    Default targets: query, value and the MLP (section 2.2). B starts at zero: no modulation at the
-    start (section 2.2). A as the authors' code draws it: U(-b, b), b = 1 / sqrt(fan_in) of one
-    flattened tensor (theirs: (n_layer, slots r d) single-task, (size, n_layer, slots, d, r) in the
-    pool), slots counting d-wide pieces of A over the targets (4 for fc, mlp_proj).
+    Default targets: query, value and the MLP's activation (section 2.2; LORA_TARGETS). B starts
+    at zero: no modulation at the start (section 2.2). A as the authors' code draws it: U(-b, b),
+    b = 1 / sqrt(fan_in) of one flattened tensor (theirs: (n_layer, slots r d) single-task,
+    (size, n_layer, slots, d, r) in the pool), slots counting d-wide pieces of A over the targets.
     """
 
     def __init__(self, cfg, rank=8, alpha=None, targets=("q", "v", "fc"), n=1, pooled=False):
@@ -495,16 +510,18 @@ class LoRA(nn.Module):
         if bad:
             raise ValueError(f"unknown LoRA targets {sorted(bad)}; "
                              f"choose from {', '.join(LORA_TARGETS)}")
+        if {"fc", "fc_weight"} <= set(targets):
+            raise ValueError("LoRA targets fc and fc_weight both hook mlp.fc: choose one")
         d, self.n_layer = cfg.n_embd, cfg.n_layer
         self.scale = (alpha or 2 * rank) / rank  # the authors': alpha = 2r, rank sweeps keep it
-        slots = sum(4 if t in ("fc", "mlp_proj") else 1 for t in targets)
+        slots = sum(LORA_TARGETS[t][1] for t in targets)
         bound = 1 / math.sqrt(slots * rank * d * (cfg.n_layer if pooled else 1))
         self.A, self.B = nn.ParameterDict(), nn.ParameterDict()
         for t in targets:
-            fan_in, fan_out = 4 * d if t == "mlp_proj" else d, 4 * d if t == "fc" else d
-            A = torch.empty(n, cfg.n_layer, fan_in, rank)
+            _, fan_in, fan_out, _ = LORA_TARGETS[t]
+            A = torch.empty(n, cfg.n_layer, fan_in * d, rank)
             self.A[t] = nn.Parameter(nn.init.uniform_(A, -bound, bound))
-            self.B[t] = nn.Parameter(torch.zeros(n, cfg.n_layer, rank, fan_out))
+            self.B[t] = nn.Parameter(torch.zeros(n, cfg.n_layer, rank, fan_out * d))
 
     def mod(self, idx=None, keep=None):
         """Linear hooks: set 0 for every sample (idx None), or set idx[b] for sample b (idx (Bsz,)
@@ -518,9 +535,10 @@ class LoRA(nn.Module):
             else:
                 s = self.scale if keep is None else self.scale * keep.view(-1, 1, 1, 1)
                 A, B = A.index_select(0, idx), B.index_select(0, idx) * s  # (Bsz, n_layer, in, r)
+            layer_name, _, _, where = LORA_TARGETS[t]
+            make = lora_output_hook if where == "output" else lora_hook
             for layer in range(self.n_layer):
-                hook = lora_hook(A[..., layer, :, :], B[..., layer, :, :])
-                out[f"blocks.{layer}.{LORA_TARGETS[t]}"] = hook
+                out[f"blocks.{layer}.{layer_name}"] = make(A[..., layer, :, :], B[..., layer, :, :])
         return out
 
     def forward(self, model, batch, task=None):

@@ -233,6 +233,9 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
             "actions": np.zeros((n, K, A), np.float32),
             "rewards": np.zeros((n, K), np.float32), "rtg": np.zeros((n, K), np.float32),
             "timesteps": np.zeros((n, K), np.int64)}
+    # a pool (L2P, L2M): how often each task's environments select each key while acting
+    n_keys = len(method.counts) if hasattr(method, "counts") else 0
+    key_counts = torch.zeros(len(tasks) * n_keys, device=device)
     obs, t = vec.reset(), 0
     progress = collect.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
     while not vec.done.all():
@@ -245,8 +248,11 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
         live, T = np.flatnonzero(~vec.done), min(t + 1, K)
         inputs = {k: torch.from_numpy(h[live, -T:]).to(device) for k, h in hist.items()}
         inputs["act_mask"] = act_mask[live]
-        kw = (method(model, inputs, task_index[torch.from_numpy(live)])[0]
-              if method is not None else {})
+        kw, aux = (method(model, inputs, task_index[torch.from_numpy(live)])
+                   if method is not None else ({}, {}))
+        if n_keys and "idx" in aux:   # idx (live, top_k)
+            flat = task_index[torch.from_numpy(live)][:, None] * n_keys + aux["idx"]
+            key_counts += torch.bincount(flat.flatten(), minlength=len(key_counts))
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             a = model.act(**inputs, **kw)
         actions = np.zeros((n, A), np.float32)
@@ -274,6 +280,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
                     "collector") != "import":   # beside it: by our own dataset's mean return
                 r["normalized_score_own_data"] = collect.own_data_score(
                     task, r["return"], targets[task].meta)
+        if n_keys:   # the keys this task selected while acting, by share
+            r["keys"] = collect.key_shares(key_counts.view(len(tasks), n_keys)[i].cpu().numpy())
         per_task[task] = r
     return {"aggregate": collect.aggregate_scores(per_task), "tasks": per_task}
 
@@ -419,7 +427,7 @@ class StopSignal:
 
 
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
-          eval_tasks=None, eval_targets=None, resume: bool = False):
+          eval_tasks=None, eval_targets=None, resume: bool = False, optimizer=None):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates, writing
     metrics.jsonl (losses and evaluations) and ckpt.pt into the run folder `out`; -> the final
     evaluation, {"step", "aggregate", "tasks"} (None without one). Every stage trains through
@@ -431,7 +439,9 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         (prompt, prefix, mod), aux["loss"] is added to the action loss; task (B,): each sample's
         index into eval_tasks;
       * record: what config.json and the checkpoint record beside the loop (e.g. the stage);
-      * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks).
+      * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks);
+      * optimizer: an AdamW over the trainable parameters to continue (continual.py keeps one
+        across its sequence); default a new one (model.configure_optimizer).
 
     Every process draws the same global batch and takes its slice, each micro-batch's loss weighted
     by its share of the batch's action tokens: 1 process, N processes (torchrun: DDP) and any
@@ -446,7 +456,8 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         torch.set_num_threads(cfg.threads)
     bf16 = cfg.bf16 and collect.bf16_available(device)
     raw = model.to(device)   # the MDDT itself; `model` may become its DDP wrapper
-    optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
+    if optimizer is None:
+        optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
     data_rng = np.random.default_rng(cfg.seed)   # the same on every rank: the same global batch
     torch.manual_seed(cfg.seed + rank)           # dropout: each rank its own masks
     eval_tasks, eval_targets = eval_tasks or tasks, eval_targets or datasets
@@ -594,9 +605,10 @@ def build_model(run: PretrainConfig, datasets: dict, seed: int = 0) -> M.MDDT:
     return net
 
 
-def load_pretrained(path, device="cpu") -> M.MDDT:
+def load_pretrained(path, device="cpu", dropout=None, history_drop=None) -> M.MDDT:
     """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of
-    `export_weights`)."""
+    `export_weights`). dropout, history_drop: train with these instead of the base's (None: the
+    base's)."""
     ckpt = collect.read_checkpoint(path, device)
     config = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else {}
     stage = config.get("stage", "pretrain") if "model" in config and "model" in ckpt else None
@@ -604,7 +616,9 @@ def load_pretrained(path, device="cpu") -> M.MDDT:
         what = f"a {stage} checkpoint" if stage else "not a checkpoint of pretrain.py"
         raise collect.UserError(f"{path}: {what}, not a pre-trained MDDT; pass "
                                 "runs/<preset>/pretrain/ckpt.pt or an export of it")
-    return M.from_checkpoint(ckpt).to(device)
+    overrides = {k: v for k, v in dict(dropout=dropout, history_drop=history_drop).items()
+                 if v is not None}
+    return M.from_checkpoint(ckpt, **overrides).to(device)
 
 
 # The small pre-trained MDDT ships in the repository (weights only, bf16):

@@ -38,8 +38,9 @@ def base(tmp_path_factory):
 
 def tiny_cfg(**kw):
     return continual.ContinualConfig(**{**dict(steps=4, batch_size=8, eval_every=0, eval_episodes=1,
-                                               fisher_batches=3, identity_steps=3, bf16=False,
-                                               lr=1e-2, pool_size=6), **kw})
+                                               fisher_batches=3, fisher_batch_size=8,
+                                               identity_steps=3, bf16=False, lr=1e-2,
+                                               pool_size=6), **kw})
 
 
 def states(folder):
@@ -60,24 +61,57 @@ def test_frozen_trunk_is_bitwise_unchanged(base, tmp_path, method):
     assert pool and res["trainable_params"] > 0
     out = json.loads((tmp_path / "results.json").read_text())
     assert np.array(out["matrix"]).shape == (2, 2) and set(out["forgetting"]) == set(SEQ)
-    if method == "l2m-oracle":  # task i trains modulator i only: routing follows the task index
-        s1, s2 = states(tmp_path)
-        B = "peft.modulators.B.q"  # zero at the start (B = 0)
-        # after task 1: only modulator 0
-        assert s1[B][0].abs().sum() > 0 and torch.all(s1[B][1] == 0)
-        # task 2: modulator 1, 0 kept
-        assert torch.equal(s2[B][0], s1[B][0]) and s2[B][1].abs().sum() > 0
 
 
-def test_l2m_counts_freeze_after_each_task(base, tmp_path):
+def test_one_optimizer_across_the_sequence(base, tmp_path):
+    """As the authors (reset_optim_on_switch=False), one AdamW runs through the sequence: its
+    moments carry over the switch, so L2M-oracle's modulator 0 still moves while task 2 trains
+    modulator 1, and its step count runs on. --reset-optimizer: a new one per task, and
+    modulator 0 stays exactly as task 1 left it."""
     data, ckpt = base
-    continual.run("l2m", SEQ, tiny_cfg(), str(ckpt), str(data), tmp_path)
+    B = "peft.modulators.B.q"  # zero at the start (B = 0)
+    for reset in (False, True):
+        out = tmp_path / str(reset)
+        continual.run("l2m-oracle", SEQ, tiny_cfg(reset_optimizer=reset), str(ckpt), str(data),
+                      out)
+        s1, s2 = states(out)
+        # after task 1: only modulator 0 (routing follows the task index)
+        assert s1[B][0].abs().sum() > 0 and torch.all(s1[B][1] == 0)
+        assert s2[B][1].abs().sum() > 0                      # task 2 trains modulator 1
+        assert torch.equal(s2[B][0], s1[B][0]) == reset     # the moments move modulator 0
+        assert (out / "02-" f"{SEQ[1]}" / "optimizer.pt").exists() != reset
+    opt = torch.load(tmp_path / "False" / f"02-{SEQ[1]}" / "optimizer.pt", weights_only=True)
+    assert {float(v["step"]) for v in opt["state"].values()} == {8.0}   # 2 tasks x 4 steps
+
+
+def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, capsys):
+    """Eq. 3's counts freeze after each task. The keys each task selected are logged: while
+    training (done.json, from the counts) and acting (every evaluation), both in results.json and
+    printed; and the learning rate the run trains with (the default x --lr-scale) is recorded."""
+    data, ckpt = base
+    cfg = tiny_cfg(lr=None, lr_scale=20.0)
+    res = continual.run("l2m", SEQ, cfg, str(ckpt), str(data), tmp_path)
     s1, s2 = states(tmp_path)
-    cfg = tiny_cfg()
     # one selection per sample and update
     assert s1["peft.counts"].sum() == cfg.steps * cfg.batch_size
     assert torch.equal(s1["peft.frozen"], s1["peft.counts"])
     assert s2["peft.counts"].sum() == 2 * cfg.steps * cfg.batch_size
+    for i, (before, after) in enumerate(((torch.zeros(6), s1["peft.counts"]),
+                                         (s1["peft.counts"], s2["peft.counts"]))):
+        n = after - before   # task i's selections while training
+        done = json.loads((tmp_path / f"{i + 1:02d}-{SEQ[i]}" / "done.json").read_text())
+        assert done["keys_trained"] == {str(k): round(float(n[k] / n.sum()), 3)
+                                        for k in n.argsort(descending=True, stable=True).tolist()
+                                        if n[k] / n.sum() >= 0.005}
+        assert res["keys"][SEQ[i]]["trained"] == done["keys_trained"]
+        acting = res["keys"][SEQ[i]]["acting"]
+        assert acting and sum(acting.values()) == pytest.approx(1, abs=0.01)
+        assert set(map(int, acting)) <= set(range(6))
+    err = capsys.readouterr().err
+    assert f"keys of {SEQ[0]}: training " in err and "; acting " in err
+    # L2M on Meta-World: 5e-5 (appendix) x 20
+    assert json.loads((tmp_path / "config.json").read_text())["lr"] == pytest.approx(1e-3)
+    assert res["lr"] == pytest.approx(1e-3) and "lr 0.001 ->" in err
 
 
 def penalty(net):
@@ -85,38 +119,51 @@ def penalty(net):
 
 
 def test_ewc_fisher_and_penalty(base):
-    """The authors' EWC: the last task's Fisher (mean squared gradient, dropout on) and anchor, and
-    the penalty lambda * F * (theta - theta*)^2 without a 1/2."""
+    """The authors' EWC: the last task's Fisher and anchor, the Fisher the mean squared gradient
+    (dropout on) of the training loss, which from the second task on holds the previous task's
+    penalty; the penalty lambda * F * (theta - theta*)^2 without a 1/2."""
     data, ckpt = base
     net = pretrain.load_pretrained(ckpt)
     continual.prepare("ewc", net, tiny_cfg(), SEQ)
     assert net.cfg.dropout > 0 and penalty(net) == 0.0  # inactive before the first task
     ds = collect.load_dataset(data / "metaworld" / "reach-v3")
+    i = net.anchor.names.index("head.weight")
+    F, anchor = (lambda: getattr(net.anchor, f"fisher{i}")), lambda: getattr(net.anchor, f"anchor{i}")
 
-    def fisher_of_head(seed):  # the same minibatches and dropout masks as consolidate(seed)
+    def fisher_of_head(seed, previous=None):  # the minibatches and dropout of consolidate(seed)
         rng, grads = np.random.default_rng(seed), []
         torch.manual_seed(seed)
         net.train()
         for _ in range(3):
             mb = pretrain.to_tensors(ds.sample(8, 5, rng), "cpu")
             net.zero_grad()
-            net.loss(net(**mb), mb["actions"], mb["act_mask"]).backward()
+            loss = net.loss(net(**mb), mb["actions"], mb["act_mask"])
+            if previous is not None:  # the head's part of the previous task's penalty
+                f, a = previous
+                loss = loss + net.anchor.lam * (f * (net.head.weight - a) ** 2).sum()
+            loss.backward()
             grads.append(net.head.weight.grad.clone())
         return torch.stack(grads).pow(2).mean(0)
-    i = net.anchor.names.index("head.weight")
     expected = fisher_of_head(1)
     net.anchor.consolidate(net, ds, 3, 8, "cpu", seed=1)
     assert penalty(net) == 0.0  # zero at the anchor
-    torch.testing.assert_close(getattr(net.anchor, f"fisher{i}"), expected, rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(F(), expected, rtol=1e-5, atol=1e-12)
     with torch.no_grad():
         net.head.weight.add_(0.1)
     assert penalty(net) == pytest.approx(float(net.anchor.lam * (expected * 0.1 ** 2).sum()),
                                          rel=1e-4)
-    # a second task replaces the Fisher and the anchor: the penalty does not grow with the tasks
-    expected = fisher_of_head(2)
+    # a second task replaces the Fisher and the anchor: the penalty does not grow with the tasks;
+    # its Fisher sees the first task's penalty (--no-fisher-penalty: the action loss alone)
+    state = net.anchor.state_dict()
+    plain = fisher_of_head(2)
+    expected = fisher_of_head(2, previous=(F().clone(), anchor().clone()))
+    assert not torch.allclose(expected, plain)
     net.anchor.consolidate(net, ds, 3, 8, "cpu", seed=2)
-    torch.testing.assert_close(getattr(net.anchor, f"fisher{i}"), expected, rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(F(), expected, rtol=1e-5, atol=1e-12)
     assert penalty(net) == 0.0
+    net.anchor.load_state_dict(state)
+    net.anchor.consolidate(net, ds, 3, 8, "cpu", seed=2, with_penalty=False)
+    torch.testing.assert_close(F(), plain, rtol=1e-5, atol=1e-12)
     net.eval()
     assert net.anchor(net, None) == ({}, {})  # acting: no penalty computed
 

@@ -78,11 +78,31 @@ def test_frozen_stay_bitwise_trainable_change(base, tmp_path, method):
             and ev["trainable_fraction"] == pytest.approx(t / total))
 
 
+def test_dropouts_are_the_bases_unless_given(base, tmp_path):
+    """Fine-tuning inherits the base's dropout and history dropout (the tiny base: 0.2, 0.5);
+    --dropout and --history-drop replace them for the run. The run's learning rate (the method's
+    default x --lr-scale) is in its config.json."""
+    data, ckpt = base
+    inherited = pretrain.load_pretrained(ckpt).cfg
+    for given in ({}, dict(dropout=0.0, history_drop=0.0)):
+        cfg = finetune.FinetuneConfig(steps=2, batch_size=8, eval_every=0, eval_episodes=0,
+                                      bf16=False, lr_scale=3.0, **given)
+        out = tmp_path / str(len(given))
+        finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), out)
+        record = json.loads((out / "config.json").read_text())
+        assert record["model"]["dropout"] == given.get("dropout", inherited.dropout)
+        assert record["model"]["history_drop"] == given.get("history_drop",
+                                                            inherited.history_drop)
+        assert record["train"]["lr"] == pytest.approx(3e-4)   # 1e-4 (appendix) x 3
+        net = finetune.load_finetuned(out / "finetuned.pt")   # evaluates with the base's config
+        assert net.cfg.dropout == inherited.dropout
+
+
 def test_count_params_and_paper_fractions():
     cfg = finetune.FinetuneConfig()
     lora = finetune.count_params("lora", cfg, "40M")
     d, L, r = 768, 6, 8
-    assert lora["trainable_params"] == L * r * ((d + d) * 2 + (d + 4 * d))  # q, v and fc
+    assert lora["trainable_params"] == L * r * ((d + d) * 2 + (4 * d + 4 * d))  # q, v, the MLP's 4d
     ft = finetune.count_params("ft", cfg, "40M")
     assert ft["trainable_fraction"] == 1.0
     r = cli("finetune.py", "--method", "prompt-tuning", "--count-params", "--preset", "paper")

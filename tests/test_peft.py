@@ -64,8 +64,8 @@ def test_identity_at_init(name):
 
 def lora_count(cfg, rank, targets):
     d = cfg.n_embd
-    io = {"q": (d, d), "k": (d, d), "v": (d, d), "proj": (d, d), "fc": (d, 4 * d),
-          "mlp_proj": (4 * d, d)}
+    io = {"q": (d, d), "k": (d, d), "v": (d, d), "proj": (d, d), "fc": (4 * d, 4 * d),
+          "fc_weight": (d, 4 * d), "mlp_proj": (4 * d, d)}
     return cfg.n_layer * sum(rank * sum(io[t]) for t in targets)
 
 
@@ -345,8 +345,31 @@ def test_lora_hook_shapes():
         for t, path in (("q", "attn.q"), ("v", "attn.v"), ("fc", "mlp.fc")):
             for i, block in enumerate(model.blocks):
                 layer = block.get_submodule(path)
-                layer.weight += (lora.A[t][0, i] @ lora.B[t][0, i] * lora.scale).T
+                M = lora.A[t][0, i] @ lora.B[t][0, i] * lora.scale
+                if t == "fc":  # on the output: (x W^T + b)(1 + M) = x (W^T (1 + M)) + b (1 + M)
+                    I = torch.eye(M.shape[0])
+                    layer.weight.copy_((layer.weight.T @ (I + M)).T)
+                    layer.bias.copy_(layer.bias @ (I + M))
+                else:
+                    layer.weight += M.T
     torch.testing.assert_close(shared, model(**b), atol=1e-5, rtol=1e-5)
+
+
+def test_lora_on_the_mlp_activation_as_the_authors():
+    """fc (the default) modulates mlp.fc's output, 4d -> 4d before the GELU (the authors' MLP);
+    fc_weight is classic LoRA on mlp.fc's weight, d -> 4d; both at once are refused."""
+    model = tiny()
+    d = model.cfg.n_embd
+    out, weight = LoRA(model.cfg, targets=("fc",)), LoRA(model.cfg, targets=("fc_weight",))
+    assert out.A["fc"].shape[-2:] == (4 * d, 8) and out.B["fc"].shape[-1] == 4 * d
+    assert weight.A["fc_weight"].shape[-2:] == (d, 8) and weight.B["fc_weight"].shape[-1] == 4 * d
+    perturb(out)
+    layer, x = model.blocks[0].mlp.fc, torch.randn(3, d)
+    h = layer(x)
+    A, B = out.A["fc"][0, 0], out.B["fc"][0, 0] * out.scale
+    torch.testing.assert_close(layer(x, out.mod()), h + h @ A @ B)
+    with pytest.raises(ValueError, match="both hook mlp.fc"):
+        LoRA(model.cfg, targets=("fc", "fc_weight"))
 
 
 def kaiming_bound(shape):
