@@ -264,7 +264,9 @@ class SequenceRun:
     seed: int
     tasks: list
     scores: dict    # task -> its score at the end (the matrix's last row)
-    forgetting: dict  # task -> its score right after its own training minus at the end
+    learned: dict   # task -> its score right after its own training (the matrix's diagonal)
+    forgetting: dict  # task -> learned minus at the end
+    keys: dict      # task -> {"trained", "acting"}: a pool's selected keys and their shares
     ret: float | None  # mean return at the end
     ret_forgetting: float | None  # the mean forgetting in returns, from each task's evaluation
     fraction: float | None
@@ -368,11 +370,18 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
                         scores=dict(zip(tasks, map(or_nan, matrix[-1]))),
+                        learned=dict(zip(tasks, map(or_nan, np.diag(matrix)))),
                         forgetting=dict(zip(tasks, map(or_nan, np.diag(matrix) - matrix[-1]))),
+                        keys=res.get("keys", {}),
                         ret=res.get("mean_return"), ret_forgetting=ret_forgetting,
                         fraction=res.get("trainable_fraction"),
                         before=retention(run.parent / "pretrain_before.json"),
                         after=retention(run / "pretrain_after.json"), path=name)]
+
+
+def top_keys(shares: dict | None, n: int = 3) -> str:
+    """{key: share} -> '3 (0.91), 7 (0.09)': the n most selected; '' without a pool."""
+    return ", ".join(f"{k} ({v:.2f})" for k, v in list((shares or {}).items())[:n])
 
 
 def retention(path: Path) -> dict | None:
@@ -731,6 +740,7 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
         row = {"suite": g.suite, "method": g.label, "tasks": len(g.scores),
                "seeds": seeds_text(g.scores), "final score IQM [95% CI]": g.score,
                "final score mean": g.mean, "paper mean": g.paper.get("score"),
+               "learned mean": mean_or_nan([x for r in g.runs for x in r.learned.values()]),
                "mean reward": g.reward, "paper mean reward": g.paper.get("reward"),
                "forgetting IQM [95% CI]": g.forgetting, "forgetting mean": g.forgetting_mean,
                "paper mean forgetting": g.paper.get("forgetting"),
@@ -742,14 +752,20 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
                 row[column] = side_mean(g.runs, side, key)
         rows.append(row)
         task_rows += [{"suite": g.suite, "method": g.label, "seed": r.seed, "task": t,
-                       "final score": r.scores[t], "forgetting": r.forgetting[t]}
+                       "learned": r.learned[t], "final score": r.scores[t],
+                       "forgetting": r.forgetting[t],
+                       "keys training": top_keys(r.keys.get(t, {}).get("trained")),
+                       "keys acting": top_keys(r.keys.get(t, {}).get("acting"))}
                       for r in g.runs for t in r.tasks]
     write_table(out, "continual", rows, "Continual fine-tuning (section 3.3): score on every task "
-                "after the last one, forgetting (right after its own training minus at the end), "
+                "after the last one, what each task scored right after its own training (learned: "
+                "the performance matrix's diagonal), forgetting (learned minus at the end), "
                 "mean reward at the end, the same forgetting in returns, pre-training tasks "
                 "before/after (--eval-pretrain). " + ci_note(resamples), written)
-    write_table(out, "continual_per_task", task_rows, "Continual fine-tuning, per task and seed.",
-                written)
+    write_table(out, "continual_per_task", task_rows, "Continual fine-tuning, per task and seed: "
+                "learned (right after its own training), at the end, forgetting; for the pools, "
+                "the keys the task selected while training on it and while acting at the end "
+                "(key (share), the three most selected).", written)
     for suite in PAPER_SUITES:
         have = {r.method for r in recs if r.suite == suite and not r.changed}
         absent = [m for m in PAPER_CONTINUAL[suite] if m not in have]

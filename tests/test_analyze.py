@@ -135,7 +135,7 @@ def finetune_run(run: Path, method: str, scores: dict, seed=0, base=BASE, finish
 
 
 def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention=False,
-                  returns=None, finished=True, **changed) -> None:
+                  returns=None, finished=True, keys=None, **changed) -> None:
     """A continual.py run folder: config.json, NN-<task>/done.json per finished task (returns: their
     evaluations' returns, row i after task i) and (finished) results.json."""
     run.mkdir(parents=True)
@@ -160,7 +160,8 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
     res = {"method": method, "tasks": tasks, "matrix": matrix.tolist(),
            "final": float(matrix[-1].mean()), "forgetting": dict(zip(tasks, forgetting.tolist())),
            "mean_forgetting": float(forgetting.mean()), "mean_return": float(returns[-1].mean()),
-           "trainable_params": 10, "trainable_fraction": 0.01, "wall_s": 1.0}
+           "trainable_params": 10, "trainable_fraction": 0.01, "wall_s": 1.0,
+           **({"keys": keys} if keys else {})}
     if retention:   # the pre-training tasks scored before (beside the runs) and after
         for path, success, score in ((run.parent / "pretrain_before.json", 0.6, 0.9),
                                      (run / "pretrain_after.json", 0.3, 0.5)):
@@ -275,7 +276,8 @@ def test_table_numbers_by_hand(tmp_path):
     cw10 = collect.SUITES["cw10"]
     matrix = np.ones((10, 10))
     matrix[-1] = [0, 0, 0, 0, 0, 0.5, 0.6, 0.7, 0.8, 1.0]
-    continual_run(root / "cl" / "l2m", "l2m", cw10, matrix)
+    continual_run(root / "cl" / "l2m", "l2m", cw10, matrix,
+                  keys={cw10[0]: {"trained": {"3": 0.9, "4": 0.1}, "acting": {"3": 1.0}}})
     tables = run_analyze(root, tmp_path / "out", resamples="500")
     (lora,) = tables["single_task"]
     assert float(lora["score IQM [95% CI]"]) == pytest.approx(0.5)
@@ -287,7 +289,11 @@ def test_table_numbers_by_hand(tmp_path):
     assert float(l2m["final score IQM [95% CI]"]) == pytest.approx(0.3)
     assert float(l2m["final score mean"]) == pytest.approx(0.36)
     assert float(l2m["forgetting mean"]) == pytest.approx(1 - 0.36)  # the diagonal is all 1
-    assert l2m["paper mean"] == "0.65"
+    assert float(l2m["learned mean"]) == 1.0 and l2m["paper mean"] == "0.65"
+    rows = {r["task"]: r for r in tables["continual_per_task"]}
+    assert [float(rows[t]["learned"]) for t in cw10] == [1.0] * 10
+    assert rows[cw10[0]]["keys training"] == "3 (0.90), 4 (0.10)"   # results.json's keys
+    assert rows[cw10[0]]["keys acting"] == "3 (1.00)" and rows[cw10[1]]["keys training"] == ""
 
 
 def test_ablation_arms_are_compared_on_the_tasks_every_arm_has(tmp_path, capsys):
