@@ -796,11 +796,15 @@ EXPERTS = Path(__file__).resolve().parent / "experts"
 EXPERT_SAC = dict(hidden=256, n_hidden=2)
 
 
+EXPERT_MARGIN = 0.05  # the first six experts (cartpole ... pendulum-swingup) trained to 0.1
+
+
 def expert_target(task: str) -> float:
-    """The deterministic return at which expert training stops: the authors' data mean plus a
-    tenth of the way to the maximum 1000, so that the noisy rollouts still average near it."""
+    """The deterministic return at which expert training stops: the authors' data mean plus
+    EXPERT_MARGIN of the way to the maximum 1000, so that the best of many 10-episode evaluations
+    still holds on unseen episodes and the noisy rollouts average near the mean."""
     data_mean = DMC_RANDOM_AND_DATA_MEAN[task][1]
-    return data_mean + 0.1 * (1000.0 - data_mean)
+    return data_mean + EXPERT_MARGIN * (1000.0 - data_mean)
 
 
 def expert_path(task: str, root: Path = EXPERTS) -> Path:
