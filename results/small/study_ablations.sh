@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# The ablations of results/small (issue 13), seed 0, one CPU thread per process, from the shipped
-# base (results/small/model.pt). Each changes one default: L2M's on CW10 (section 3.4; appendices
-# 'Query Representation Ablations', 'Alternative Modulators'; the pool size), or LoRA's rank in the
-# single-task study (appendix 'What rank is required in LoRA?'). The defaults' runs are the continual
+# The ablations of results/small, seed 0, one CPU thread per process, from the shipped base
+# (results/small/model.pt). Each changes one default: L2M's on CW10 (section 3.4; appendices
+# 'Query Representation Ablations', 'Alternative Modulators'; the pool size), LoRA's rank in the
+# single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
+# fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
+# and DMC6; not in the paper, whose base has none). The defaults' runs are the continual
 # and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
 # a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
@@ -25,13 +27,17 @@ names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
-  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16)
+  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
                    python finetune.py --method lora --suite "$suite" --lora-rank "${n#lora-rank-}" \
                      --out "$out/$n" "${base[@]}"
                  done ;;
+    history-drop-0) for m in ft lora; do for suite in cw10 dmc6; do
+                      python finetune.py --method "$m" --suite "$suite" --history-drop 0 \
+                        --out "$out/$n" "${base[@]}"
+                    done; done ;;
     *) [ -n "${flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
        # shellcheck disable=SC2086
        python continual.py --method l2m --suite cw10 ${flags[$n]} --out "$out/$n" "${base[@]}" ;;
