@@ -380,11 +380,6 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
                         after=retention(run / "pretrain_after.json"), path=name)]
 
 
-def top_keys(shares: dict | None, n: int = 3) -> str:
-    """{key: share} -> '3 (0.91), 7 (0.09)': the n most selected; '' without a pool."""
-    return ", ".join(f"{k} ({v:.2f})" for k, v in list((shares or {}).items())[:n])
-
-
 def retention(path: Path) -> dict | None:
     """The pre-training tasks' aggregates of --eval-pretrain, recomputed from the per-task results
     (DMControl by the paper's constants)."""
@@ -755,8 +750,8 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
         task_rows += [{"suite": g.suite, "method": g.label, "seed": r.seed, "task": t,
                        "learned": r.learned[t], "final score": r.scores[t],
                        "forgetting": r.forgetting[t],
-                       "keys training": top_keys(r.keys.get(t, {}).get("trained")),
-                       "keys acting": top_keys(r.keys.get(t, {}).get("acting"))}
+                       "keys training": collect.top_keys(r.keys.get(t, {}).get("trained")),
+                       "keys acting": collect.top_keys(r.keys.get(t, {}).get("acting"))}
                       for r in g.runs for t in r.tasks]
     write_table(out, "continual", rows, "Continual fine-tuning (section 3.3): score on every task "
                 "after the last one, what each task scored right after its own training (learned: "

@@ -530,6 +530,11 @@ def key_shares(counts) -> dict:
     return {str(k): round(float(counts[k] / total), 3) for k in order if counts[k] / total >= 0.005}
 
 
+def top_keys(shares: dict | None, n: int = 3) -> str:
+    """key_shares' {key: share} -> '3 (0.91), 7 (0.09)': the n most selected; '' for none."""
+    return ", ".join(f"{k} ({v:.2f})" for k, v in list((shares or {}).items())[:n])
+
+
 def aggregate_scores(per_task: dict) -> dict:
     """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's
     'Mean Reward'), and per domain the mean success rate (last step; any step beside it) or the mean

@@ -255,10 +255,9 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             for i, t in enumerate(tasks)}
     if any(k["trained"] or k["acting"] for k in keys.values()):
         results["keys"] = keys
-        top = lambda shares: ", ".join(f"{k} ({v:.2f})" for k, v in list(shares.items())[:3])
         for t, k in keys.items():
-            print(f"keys of {t}: training {top(k['trained']) or '-'}; acting {top(k['acting'])}",
-                  file=sys.stderr)
+            print(f"keys of {t}: training {collect.top_keys(k['trained']) or '-'}; "
+                  f"acting {collect.top_keys(k['acting'])}", file=sys.stderr)
     if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
         ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
                                cfg.seed + 20_000, s.device, s.bf16,
