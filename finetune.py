@@ -327,7 +327,8 @@ def main(argv=None):
     add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
     p.add_argument("--count-params", action="store_true",
                    help="print trainable parameters as JSON and exit")
-    pretrain.add_config_flags(p, FinetuneConfig, PRESETS, types={"lr": float, "dropout": float, "history_drop": float})
+    pretrain.add_config_flags(p, FinetuneConfig, PRESETS,
+                              types={"lr": float, "dropout": float, "history_drop": float})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]

@@ -464,8 +464,8 @@ def n_params(model_or_cfg):
 # LoRA target -> (the layer it hooks, A's fan-in and B's fan-out in units of d, where it adds)
 LORA_TARGETS = {"q": ("attn.q", 1, 1, "weight"), "k": ("attn.k", 1, 1, "weight"),
                 "v": ("attn.v", 1, 1, "weight"), "proj": ("attn.proj", 1, 1, "weight"),
-                # the paper's 'activation in the feed-forward block', as the authors' MLP: a 4d -> 4d
-                # modulation of mlp.fc's output, before the GELU
+                # the paper's 'activation in the feed-forward block', as the authors' MLP: a
+                # 4d -> 4d modulation of mlp.fc's output, before the GELU
                 "fc": ("mlp.fc", 4, 4, "output"),
                 "fc_weight": ("mlp.fc", 1, 4, "weight"),   # classic LoRA on mlp.fc's weight
                 "mlp_proj": ("mlp.proj", 4, 1, "weight")}

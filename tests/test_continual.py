@@ -128,7 +128,8 @@ def test_ewc_fisher_and_penalty(base):
     assert net.cfg.dropout > 0 and penalty(net) == 0.0  # inactive before the first task
     ds = collect.load_dataset(data / "metaworld" / "reach-v3")
     i = net.anchor.names.index("head.weight")
-    F, anchor = (lambda: getattr(net.anchor, f"fisher{i}")), lambda: getattr(net.anchor, f"anchor{i}")
+    F = lambda: getattr(net.anchor, f"fisher{i}")
+    anchor = lambda: getattr(net.anchor, f"anchor{i}")
 
     def fisher_of_head(seed, previous=None):  # the minibatches and dropout of consolidate(seed)
         rng, grads = np.random.default_rng(seed), []
