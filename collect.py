@@ -801,7 +801,7 @@ EXPERTS = Path(__file__).resolve().parent / "experts"
 EXPERT_SAC = dict(hidden=256, n_hidden=2)
 
 
-EXPERT_MARGIN = 0.05  # the first six experts (cartpole ... pendulum-swingup) trained to 0.1
+EXPERT_MARGIN = 0.05  # the experts through walker-stand and finger-spin trained to 0.1
 
 
 def expert_target(task: str) -> float:
