@@ -62,8 +62,6 @@ class AdaptConfig:
                                    "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
     lora_rank: int = flag(8, "LoRA rank r (eq. 1), single-task or in L2M's pool", low=1)
-    # unset, both come from the base's config: the small base trains with dropout 0 and history
-    # dropout 0.5, the paper's with dropout 0.2 and no history dropout
     dropout: float | None = flag(None, "dropout in the trunk while adapting (default: the base's; "
                                        "small 0, paper 0.2)", low=0.0)
     history_drop: float | None = flag(None, "history dropout while adapting (default: the base's; "

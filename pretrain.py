@@ -248,10 +248,10 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
         live, T = np.flatnonzero(~vec.done), min(t + 1, K)
         inputs = {k: torch.from_numpy(h[live, -T:]).to(device) for k, h in hist.items()}
         inputs["act_mask"] = act_mask[live]
-        kw, aux = (method(model, inputs, task_index[torch.from_numpy(live)])
-                   if method is not None else ({}, {}))
+        task_live = task_index[torch.from_numpy(live)]
+        kw, aux = method(model, inputs, task_live) if method is not None else ({}, {})
         if n_keys and "idx" in aux:   # idx (live, top_k)
-            flat = task_index[torch.from_numpy(live)][:, None] * n_keys + aux["idx"]
+            flat = task_live[:, None] * n_keys + aux["idx"]
             key_counts += torch.bincount(flat.flatten(), minlength=len(key_counts))
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             a = model.act(**inputs, **kw)
