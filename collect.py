@@ -857,12 +857,15 @@ class Expert:
 
 
 def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every: int = 5_000,
-                 eval_episodes: int = 10, final_episodes: int = 20, root: Path = EXPERTS,
-                 work: Path = Path("runs/experts"), compile: bool = True) -> dict:
+                 eval_episodes: int = 10, confirm_episodes: int = 20, final_episodes: int = 20,
+                 root: Path = EXPERTS, work: Path = Path("runs/experts"),
+                 compile: bool = True) -> dict:
     """Train SAC on a DMControl task until its deterministic return over `eval_episodes` reaches
-    `expert_target` (or `max_steps`), keep the best actor, evaluate it on `final_episodes` unseen
-    episodes and write root/<task>.pt and root/<task>.json (the learning curve and the figures).
-    A killed run resumes from work/.<task>.partial/ (its replay buffer: not for git)."""
+    `expert_target` and, on `confirm_episodes` fresh episodes, still does (the best of many short
+    evaluations overstates a policy that sometimes falls); ship that actor (at `max_steps`: the
+    best by evaluation), evaluate it on `final_episodes` unseen episodes and write root/<task>.pt
+    and root/<task>.json (the learning curve and the figures). A killed run resumes from
+    work/.<task>.partial/ (its replay buffer: not for git)."""
     spec = task_spec(task)
     if spec.domain != "dmcontrol":
         raise UserError(f"--train-experts trains DMControl experts; {task} is Meta-World (its "
@@ -879,12 +882,21 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
     cpu0 = time.process_time() - best["cpu_s"]      # CPU seconds, summed over resumed runs
     prog = Progress(max_steps, f"expert {task}")
 
+    confirm_env, confirmations = RawObs(make_env(task, seed + 30_000)), []
+
     def on_eval(t, ret, agent):
+        partial.mkdir(parents=True, exist_ok=True)
         if ret > best["return"]:
             best.update({"return": ret, "step": t})
-            partial.mkdir(parents=True, exist_ok=True)
             save_expert(best_file, task, agent)
-        return ret >= target
+        if ret < target:
+            return False
+        confirmed = sac.evaluate(agent, confirm_env, confirm_episodes)[0]
+        confirmations.append([t, confirmed])
+        if confirmed >= target:   # this actor ships
+            best.update({"return": ret, "step": t})
+            save_expert(best_file, task, agent)
+        return confirmed >= target
 
     def on_checkpoint(s):
         best["cpu_s"] = time.process_time() - cpu0
@@ -910,7 +922,8 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
     info = {"task": task, "seed": seed, "steps": int(res["state"]["step"]),
             "best_eval_step": best["step"], "best_eval_return": best["return"],
             "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
-            "final_episodes": final_episodes, "target": target, "paper_random": random,
+            "confirmations": confirmations, "final_episodes": final_episodes,
+            "target": target, "paper_random": random,
             "paper_data_mean": data_mean, "cpu_s": round(cpu_s, 1), "sac": asdict(cfg),
             "eval_curve": res["curve"]}
     write_json(Path(root) / f"{task}.json", info)

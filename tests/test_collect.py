@@ -425,3 +425,24 @@ def test_meta_and_check_give_success_at_the_last_and_at_any_step(tmp_path, capsy
     table = capsys.readouterr().out
     assert "success (last step) | success (any step)" in table
     assert "| faucet-close-v3 | 2 | 400 |" in table and "| 0.00 | 1.00 |" in table
+
+
+def test_an_expert_ships_only_once_fresh_episodes_confirm_its_evaluation(tmp_path, monkeypatch):
+    """--train-experts stops when an evaluation reaches the target and a second one, on fresh
+    episodes, confirms it (the best of many short evaluations overstates a policy that sometimes
+    falls). A target below every return: the first evaluation stops the run once confirmed; above
+    every return: no confirmation is tried and the run goes to --steps, shipping its best actor."""
+    monkeypatch.setattr(collect, "EXPERT_SAC", dict(hidden=32, n_hidden=2))   # seconds, not hours
+    for target in (-1.0, 1e9):
+        monkeypatch.setattr(collect, "expert_target", lambda task: target)
+        root = tmp_path / f"experts{target:g}"
+        info = collect.train_expert("pendulum-swingup", max_steps=3000, eval_every=1000,
+                                    eval_episodes=1, confirm_episodes=1, final_episodes=1,
+                                    root=root, work=tmp_path / "work", compile=False)
+        if target < 0:
+            assert len(info["confirmations"]) == 1 and info["steps"] <= 2000
+            assert info["best_eval_step"] == info["confirmations"][0][0] == 1000
+        else:
+            assert info["confirmations"] == [] and info["steps"] == 3000
+        assert collect.Expert("pendulum-swingup", root).act(np.zeros(3, np.float32)).shape == (1,)
+        assert not (tmp_path / "work" / ".pendulum-swingup.partial").exists()
