@@ -857,7 +857,7 @@ class Expert:
 
 
 def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every: int = 5_000,
-                 eval_episodes: int = 10, confirm_episodes: int = 20, final_episodes: int = 20,
+                 eval_episodes: int = 10, confirm_episodes: int = 50, final_episodes: int = 20,
                  root: Path = EXPERTS, work: Path = Path("runs/experts"),
                  compile: bool = True) -> dict:
     """Train SAC on a DMControl task until its deterministic return over `eval_episodes` reaches
