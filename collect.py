@@ -799,8 +799,6 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
 EXPERTS = Path(__file__).resolve().parent / "experts"
 # 2 hidden layers (standard SAC) instead of the paper's 3: twice the updates/s on a CPU core
 EXPERT_SAC = dict(hidden=256, n_hidden=2)
-
-
 EXPERT_MARGIN = 0.05  # the experts through walker-stand and finger-spin trained to 0.1
 
 
@@ -875,14 +873,15 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
     partial = Path(work) / f".{task}.partial"
     state_file, best_file = partial / "sac_state.pt", partial / "best.pt"
     state = read_sac_state(state_file, cfg, max_steps) if state_file.exists() else None
-    best = {"return": -math.inf, "step": 0, "cpu_s": 0.0}
+    best = {"return": -math.inf, "step": 0, "cpu_s": 0.0, "confirmations": []}
     if state is not None:
         best.update(state["best"])
         print(f"{task}: resuming SAC at step {state['step']}", file=sys.stderr)
+    confirmations = best["confirmations"]   # [step, return on fresh episodes] of each try
     cpu0 = time.process_time() - best["cpu_s"]      # CPU seconds, summed over resumed runs
     prog = Progress(max_steps, f"expert {task}")
 
-    confirm_env, confirmations = RawObs(make_env(task, seed + 30_000)), []
+    confirm_env = RawObs(make_env(task, seed + 30_000))
 
     def on_eval(t, ret, agent):
         partial.mkdir(parents=True, exist_ok=True)
@@ -900,7 +899,7 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
 
     def on_checkpoint(s):
         best["cpu_s"] = time.process_time() - cpu0
-        s["best"] = dict(best)
+        s["best"] = {**best, "confirmations": [list(c) for c in confirmations]}
         partial.mkdir(parents=True, exist_ok=True)
         atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
 
