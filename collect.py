@@ -1028,10 +1028,11 @@ class UserError(Exception):
 
 
 def run_main(main) -> None:
-    """Run a stage's `main()`; bad input ends as one clear line instead of a traceback."""
+    """Run a stage's `main()`; bad input, or a training run gone NaN, ends as one clear line
+    instead of a traceback."""
     try:
         main()
-    except UserError as e:
+    except (UserError, FloatingPointError) as e:   # the latter: a training run's NaN
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 

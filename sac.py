@@ -85,9 +85,16 @@ def init_mlp(n: int, inp: int, out: int, cfg: SACConfig, gen: torch.Generator) -
 
 
 def _tanh(x: torch.Tensor) -> torch.Tensor:
-    """tanh; when compiled written as 1 - 2 / (exp(2x) + 1), the same function, for which inductor's
-    CPU code is faster than for torch.tanh."""
-    return 1 - 2 / (torch.exp(2 * x) + 1) if torch.compiler.is_compiling() else torch.tanh(x)
+    """tanh; when compiled written as `_tanh_fused`, for which inductor's CPU code is faster than
+    for torch.tanh."""
+    return _tanh_fused(x) if torch.compiler.is_compiling() else torch.tanh(x)
+
+
+def _tanh_fused(x: torch.Tensor) -> torch.Tensor:
+    """tanh as 1 - 2 / (exp(2x) + 1), x clamped to +-20 first: float32's tanh is +-1 from 9.1 on,
+    but past 44 exp(2x) overflows and the gradient is inf / inf = NaN (finger-turn_hard's actor
+    diverged that way after 258K steps)."""
+    return 1 - 2 / (torch.exp(2 * x.clamp(-20, 20)) + 1)
 
 
 def mlp(p: dict, x: torch.Tensor, cfg: SACConfig) -> torch.Tensor:
@@ -429,6 +436,10 @@ def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress
             act = rng.uniform(-1, 1, act_dim).astype(np.float32)
         else:
             act = agent.act(obs)
+            if not np.isfinite(act).all():   # NaN weights: every later step would be NaN too
+                raise FloatingPointError(
+                    f"SAC diverged: its action after {t} steps is not finite (resuming from the last "
+                    f"checkpoint, step {last_ckpt}, repeats it); start afresh with another --seed")
         next_obs, rew, terminated, truncated, info = env.step(act)
         next_obs = np.asarray(next_obs, np.float32)
         buf.add(obs, act, rew, next_obs, terminated)

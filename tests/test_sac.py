@@ -326,6 +326,31 @@ def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
     assert [c["step"] for c in info["eval_curve"]] == [1000]
 
 
+def test_fused_tanh_is_tanh_with_finite_gradients_far_out():
+    """The compiled tanh (1 - 2 / (exp(2x) + 1)) equals torch.tanh, and far out, where exp(2x)
+    overflows float32 (x > 44), its gradient is 0 as tanh's, not inf / inf = NaN."""
+    x = torch.tensor([-300.0, -60.0, -45.0, -9.0, -1.0, 0.0, 0.5, 9.0, 45.0, 60.0, 300.0],
+                     requires_grad=True)
+    y = S._tanh_fused(x)
+    torch.testing.assert_close(y, torch.tanh(x), atol=1e-6, rtol=0)
+    (g,) = torch.autograd.grad(y.sum(), x)
+    assert torch.isfinite(g).all()
+    torch.testing.assert_close(g, 1 - torch.tanh(x.detach()).pow(2), atol=1e-6, rtol=0)
+
+
+def test_a_diverged_actor_ends_the_run_with_one_message():
+    """NaN weights (a diverged update) stop SAC at its next action with a FloatingPointError, which
+    the scripts print as one line, instead of handing NaN to the physics."""
+    cfg = S.SACConfig(**SMALL)
+    saved = []
+    S.train(ToyEnv(0), 200, cfg, seed=0, act_dim=1, checkpoint_every=100,
+            on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
+    state = saved[0]
+    state["agent"]["actor"]["in_w"].fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=f"after {state['step']} steps is not finite"):
+        S.train(ToyEnv(0), 400, cfg, seed=0, act_dim=1, state=state)
+
+
 def test_eval_every_zero_means_no_evaluation():
     out = S.train(ToyEnv(0), 200, S.SACConfig(**SMALL), seed=0, act_dim=1,
                         eval_env=ToyEnv(1), eval_every=0)
