@@ -438,8 +438,9 @@ def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress
             act = agent.act(obs)
             if not np.isfinite(act).all():   # NaN weights: every later step would be NaN too
                 raise FloatingPointError(
-                    f"SAC diverged: its action after {t} steps is not finite (resuming from the last "
-                    f"checkpoint, step {last_ckpt}, repeats it); start afresh with another --seed")
+                    f"SAC diverged: its action after {t} steps is not finite (resuming from the "
+                    f"last checkpoint, step {last_ckpt}, repeats it); start afresh with another "
+                    "--seed")
         next_obs, rew, terminated, truncated, info = env.step(act)
         next_obs = np.asarray(next_obs, np.float32)
         buf.add(obs, act, rew, next_obs, terminated)
