@@ -338,17 +338,20 @@ def test_fused_tanh_is_tanh_with_finite_gradients_far_out():
     torch.testing.assert_close(g, 1 - torch.tanh(x.detach()).pow(2), atol=1e-6, rtol=0)
 
 
-def test_a_diverged_actor_ends_the_run_with_one_message():
-    """NaN weights (a diverged update) stop SAC at its next action with a FloatingPointError, which
-    the scripts print as one line, instead of handing NaN to the physics."""
+def test_a_diverged_actor_ends_the_run_with_one_message(capsys):
+    """NaN weights (a diverged update) stop SAC at its next action, and the scripts print that as
+    one line and exit 2, instead of handing NaN to the physics."""
     cfg = S.SACConfig(**SMALL)
     saved = []
     S.train(ToyEnv(0), 200, cfg, seed=0, act_dim=1, checkpoint_every=100,
             on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
     state = saved[0]
     state["agent"]["actor"]["in_w"].fill_(float("nan"))
-    with pytest.raises(FloatingPointError, match=f"after {state['step']} steps is not finite"):
-        S.train(ToyEnv(0), 400, cfg, seed=0, act_dim=1, state=state)
+    with pytest.raises(SystemExit) as stop:
+        collect.run_main(lambda: S.train(ToyEnv(0), 400, cfg, seed=0, act_dim=1, state=state))
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1
+    assert err.startswith(f"error: SAC diverged: its action after {state['step']} steps is not")
 
 
 def test_eval_every_zero_means_no_evaluation():
