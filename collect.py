@@ -899,7 +899,7 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
 
     def on_checkpoint(s):
         best["cpu_s"] = time.process_time() - cpu0
-        s["best"] = {**best, "confirmations": [list(c) for c in confirmations]}
+        s["best"] = dict(best)   # serialised at once: a shallow copy is enough
         partial.mkdir(parents=True, exist_ok=True)
         atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
 
