@@ -609,6 +609,10 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
             row[f"{MEASURE[domain]} IQM [95% CI]"] = aggregate(scores, resamples)
             row[f"{MEASURE[domain]} mean"] = pooled_mean(scores)
             row[f"paper mean (40M, {suite})"] = PAPER_PRETRAIN[key]
+        own = {t: [or_nan(r.get("normalized_score_own_data"))] for t, r in run.tasks.items()
+               if collect.domain_of(t) == "dmcontrol"}
+        # beside the paper's constants: normalized by our own datasets' mean return, labelled
+        row["normalized by own data IQM [95% CI]"] = aggregate(own, resamples)
         row["mean reward"] = float(np.mean([r["return"] for r in run.tasks.values()]))
         row["paper mean reward (40M)"] = PAPER_PRETRAIN["mean_return"]
         row["step"] = run.step
@@ -616,12 +620,14 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         task_rows += [{"run": run.name, "task": t, "domain": collect.domain_of(t),
                        "score": or_nan(collect.task_score(t, r)),
                        "success at any step": or_nan(r.get("success_rate_any")),
+                       "normalized by own data": or_nan(r.get("normalized_score_own_data")),
                        "return": r["return"]}
                       for t, r in run.tasks.items()]
     write_table(out, "pretrain", rows, "Pre-training: the MDDT on its own tasks (section 3.1). "
                 + ci_note(resamples), written)
     write_table(out, "pretrain_per_task", task_rows, "Pre-training, per task: success rate at the "
-                "last step (Meta-World) or normalized score (DMControl).", written)
+                "last step (Meta-World) or normalized score (DMControl: by the paper's random and data-mean "
+                "returns; beside it by our own dataset's mean return).", written)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for run in runs:
         loss = [(r["step"], r["loss"]) for r in run.metrics if "loss" in r]

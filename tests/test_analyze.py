@@ -88,7 +88,7 @@ def result(task, score, ret=500.0):
     random, data_mean = collect.DMC_RANDOM_AND_DATA_MEAN[task]
     ret = random + score * (data_mean - random)
     return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0,
-            "normalized_score": score}
+            "normalized_score": score, "normalized_score_own_data": score / 2}
 
 
 def evaluation(scores: dict) -> dict:
@@ -294,6 +294,24 @@ def test_table_numbers_by_hand(tmp_path):
     assert [float(rows[t]["learned"]) for t in cw10] == [1.0] * 10
     assert rows[cw10[0]]["keys training"] == "3 (0.90), 4 (0.10)"   # results.json's keys
     assert rows[cw10[0]]["keys acting"] == "3 (1.00)" and rows[cw10[1]]["keys training"] == ""
+
+
+def test_pretrain_tables_give_both_dmc_normalizations(tmp_path):
+    """DMControl by the paper's constants and, labelled beside it, by our own data (here half the
+    paper's score, as result() writes it): per task, and the IQM over the four DMC tasks."""
+    dmc = collect.SUITES["dmc10"][:4]
+    scores = {CW[0]: 1.0, **dict(zip(dmc, [0.2, 0.4, 0.6, 0.8]))}
+    pretrain_run(tmp_path / "runs" / "pretrain", scores)
+    tables = run_analyze(tmp_path / "runs", tmp_path / "out", resamples="200")
+    rows = {r["task"]: r for r in tables["pretrain_per_task"]}
+    for t in dmc:
+        assert float(rows[t]["score"]) == pytest.approx(scores[t])
+        assert float(rows[t]["normalized by own data"]) == pytest.approx(scores[t] / 2)
+    assert rows[CW[0]]["normalized by own data"] == "nan"   # Meta-World: success, not normalized
+    (row,) = tables["pretrain"]
+    # IQM of four scores: the middle two, (0.4 + 0.6) / 2 = 0.5, and half of it by own data
+    assert float(row["normalized score IQM [95% CI]"]) == pytest.approx(0.5)
+    assert float(row["normalized by own data IQM [95% CI]"]) == pytest.approx(0.25)
 
 
 def test_ablation_arms_are_compared_on_the_tasks_every_arm_has(tmp_path, capsys):
