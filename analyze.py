@@ -626,8 +626,8 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
     write_table(out, "pretrain", rows, "Pre-training: the MDDT on its own tasks (section 3.1). "
                 + ci_note(resamples), written)
     write_table(out, "pretrain_per_task", task_rows, "Pre-training, per task: success rate at the "
-                "last step (Meta-World) or normalized score (DMControl: by the paper's random and data-mean "
-                "returns; beside it by our own dataset's mean return).", written)
+                "last step (Meta-World) or normalized score (DMControl: by the paper's random and "
+                "data-mean returns; beside it by our own dataset's mean return).", written)
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
     for run in runs:
         loss = [(r["step"], r["loss"]) for r in run.metrics if "loss" in r]
@@ -1040,7 +1040,8 @@ def main(argv=None):
     made = [w.name for w in written]
     kept = [n for n in old.get("from_data", []) if n not in made and (out / n).exists()]
     if kept:
-        notes.append(f"kept: made from datasets by an earlier run, not remade here: {', '.join(kept)}")
+        notes.append("kept: made from datasets by an earlier run, not remade here: "
+                     + ", ".join(kept))
     record = {"args": vars(args), "written": made, "from_data": from_data + kept}
     collect.write_json(out / "analyze.json", record)
     for note in notes:
