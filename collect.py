@@ -1032,7 +1032,7 @@ def run_main(main) -> None:
     instead of a traceback."""
     try:
         main()
-    except (UserError, FloatingPointError) as e:   # the latter: a training run's NaN
+    except (UserError, FloatingPointError) as e:   # the latter: a training run gone NaN
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 

@@ -396,12 +396,13 @@ def restore(ckpt_path: Path, record: dict, raw, optimizer, data_rng, rank, world
 
 
 def check_finite(loss: float, grad_norm: float, step: int) -> None:
-    """A NaN or infinite loss stops the run before it touches the weights."""
+    """A NaN or infinite loss stops the run before it touches the weights (FloatingPointError, as
+    SAC's diverged action: collect.run_main prints either as one line)."""
     for what, x in (("loss", loss), ("gradient norm", grad_norm)):
         if not math.isfinite(x):
-            raise collect.UserError(f"{what} became {'NaN' if math.isnan(x) else x} at step "
-                                    f"{step + 1}; lower --lr or check the data (the last "
-                                    "checkpoint is untouched)")
+            raise FloatingPointError(f"{what} became {'NaN' if math.isnan(x) else x} at step "
+                                     f"{step + 1}; lower --lr or check the data (the last "
+                                     "checkpoint is untouched)")
 
 
 class StopSignal:
