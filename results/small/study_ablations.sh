@@ -4,7 +4,8 @@
 # 'Query Representation Ablations', 'Alternative Modulators'; the pool size), LoRA's rank in the
 # single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
 # fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
-# and DMC6; not in the paper, whose base has none). The defaults' runs are the continual
+# and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
+# twice the small preset's 1000 per task, on CW10 and DMC6). The defaults' runs are the continual
 # and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
 # a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
@@ -27,7 +28,7 @@ names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
-  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0)
+  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0 steps-2000)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
@@ -38,6 +39,10 @@ for n in "${names[@]}"; do
                       python finetune.py --method "$m" --suite "$suite" --history-drop 0 \
                         --out "$out/$n" "${base[@]}"
                     done; done ;;
+    steps-2000) for suite in cw10 dmc6; do
+                  python continual.py --method l2m --suite "$suite" --steps 2000 --out "$out/$n" \
+                    "${base[@]}"
+                done ;;
     *) [ -n "${flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
        # shellcheck disable=SC2086
        python continual.py --method l2m --suite cw10 ${flags[$n]} --out "$out/$n" "${base[@]}" ;;
