@@ -569,6 +569,7 @@ def test_end_to_end_with_the_real_stages(tmp_path):
     assert r.returncode == 0, r.stderr
     assert not any(line.startswith(("skipped", "incomplete")) for line in r.stdout.splitlines())
     tables = {p.stem: list(csv.DictReader(open(p))) for p in (tmp_path / "out").glob("*.csv")}
-    assert [row["method"] for row in tables["single_task"]] == ["lora"]
-    assert [row["method"] for row in tables["continual"]] == ["ft"]
+    # --steps 4 differs from the tiny preset's: an ablation field, so it labels the runs
+    assert [row["method"] for row in tables["single_task"]] == ["lora [steps=4]"]
+    assert [row["method"] for row in tables["continual"]] == ["ft [steps=4]"]
     assert [row["run"] for row in tables["pretrain"]] == ["pretrain"]
