@@ -118,14 +118,15 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 
 # Settings that ablations change (section 3.4; appendices 'What rank is required in LoRA?', 'What
 # matrices should be modulated using LoRA?', 'Query Representation Ablations', 'Alternative
-# Modulators', 'EWC Hyper-Parameter Search'; steps: the updates per task). A run is labelled with those its config.json lists
-# as "changed", e.g. 'lora [lora_rank=4]'; 'pretrained' when its base model is not the one most
-# runs of its stage used (the cross-domain ablation, appendix 'Cross-domain FT'); 'data' on a task
-# whose dataset is not the one most runs of that task trained on.
+# Modulators', 'EWC Hyper-Parameter Search'; steps: the updates per task). A run is labelled
+# with those its config.json lists as "changed", e.g. 'lora [lora_rank=4]'; 'pretrained' when its
+# base model is not the one most runs of its stage used (the cross-domain ablation, appendix
+# 'Cross-domain FT'); 'data' on a task whose dataset is not the one most runs of that task
+# trained on.
 ABLATIONS = ("steps", "lora_rank", "lora_targets", "adapter_reduction", "prompt_length",
-             "modulator", "pool_size", "query_token", "query_layer", "query_history", "query_timestep",
-             "ewc_lambda", "identity_keys", "history_drop", "dropout", "reset_optimizer",
-             "pretrained", "data")
+             "modulator", "pool_size", "query_token", "query_layer", "query_history",
+             "query_timestep", "ewc_lambda", "identity_keys", "history_drop", "dropout",
+             "reset_optimizer", "pretrained", "data")
 MEASURE = {"metaworld": "success rate", "dmcontrol": "normalized score"}
 SHORT = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "reward"}
 AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # evaluate()'s
