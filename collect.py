@@ -611,13 +611,15 @@ class HoldingExpert:
     region before the last step, where the paper's metric reads success. Here, once the success flag
     reads true, a PD control holds the hand where it was (gain HOLD_GAINS, damping by the hand's
     velocity: the mocap that drives the hand runs ahead of it) with that step's gripper effort;
-    when success is lost the expert takes over again. hold=False: the plain expert."""
+    when success is lost the expert takes over again. A task in HOLD_BEYOND holds a few cm further
+    on, toward the goal. hold=False: the plain expert."""
 
     def __init__(self, name: str, hold: bool = True):
         import warnings
         from metaworld.policies import ENV_POLICY_MAP
         warnings.filterwarnings("ignore", message="Constant.*may be too high")   # their gains
         self.expert, self.hold, self.at, self.grip = ENV_POLICY_MAP[name](), hold, None, 0.0
+        self.beyond = HOLD_BEYOND.get(name, 0.0)
 
     def act(self, obs: np.ndarray, success: bool) -> np.ndarray:
         if not (self.hold and success):
@@ -625,13 +627,18 @@ class HoldingExpert:
             return self.expert.get_action(obs[:39].astype(np.float64))
         hand, before = obs[:3], obs[18:21]   # the observation holds the previous frame's too
         if self.at is None:
-            self.at = hand.copy()
+            to_goal = (obs[36:39] - obs[11:14]) * [1, 1, 0]   # stick-pull: thermos to goal, in xy
+            self.at = hand + self.beyond * to_goal / max(np.linalg.norm(to_goal), 1e-6)
             self.grip = self.expert.get_action(obs[:39].astype(np.float64))[3]
         kp, kd = HOLD_GAINS
         return np.append(np.clip(kp * (self.at - hand) - kd * (hand - before), -1, 1), self.grip)
 
 
 HOLD_GAINS = (25.0, 100.0)   # the experts' own position gain; damping: 1 action unit per cm/step
+# metres past the hand's place at first success where the hold sits, toward the goal. stick-pull's
+# stick hooks the thermos handle by a few mm when the flag first reads true, and a hold in place
+# lets it slip out (100 episodes, last step: 0.56 in place, 0.75 held 5 cm on)
+HOLD_BEYOND = {"stick-pull-v3": 0.05}
 
 
 def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0,

@@ -413,6 +413,19 @@ def test_holding_expert_ends_in_success(task):
     assert held["success_rate"] == 1.0 and info["hold"] is True
 
 
+def test_stick_pull_holds_beyond_first_success_toward_the_goal():
+    """stick-pull's hold sits HOLD_BEYOND (5 cm) past the hand, on the thermos's way to its goal in
+    the plane; every other task holds where the hand is."""
+    obs = np.zeros(collect.STATE_DIM, np.float32)
+    obs[:3], obs[18:21] = [0.1, 0.6, 0.2], [0.1, 0.6, 0.2]     # hand now and a frame before
+    obs[11:14], obs[36:39] = [0.0, 0.7, 0.1], [0.3, 0.3, 0.4]  # thermos and its goal
+    for name, beyond in (("stick-pull-v3", 0.05), ("push-v3", 0.0)):
+        expert = collect.HoldingExpert(name)
+        expert.act(obs, success=True)
+        np.testing.assert_allclose(expert.at, obs[:3] + beyond * np.array([0.6, -0.8, 0.0]),
+                                   atol=1e-6)
+
+
 def test_meta_and_check_give_success_at_the_last_and_at_any_step(tmp_path, capsys):
     out = tmp_path / "data"
     collect.main(["--tasks", "faucet-close", "--episodes", "2", "--noise-start", "0", "--no-hold",

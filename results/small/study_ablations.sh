@@ -5,7 +5,8 @@
 # single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
 # fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
 # and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
-# twice the small preset's 1000 per task, on CW10 and DMC6). The defaults' runs are the continual
+# twice the small preset's 1000 per task, on CW10 and DMC6), or the optimizer (reset-optimizer: a new
+# AdamW for every task, the authors keep one). The defaults' runs are the continual
 # and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
 # a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
@@ -22,13 +23,15 @@ declare -A flags=(
   [query-layer-last]="--query-layer last"  [query-history-1]="--query-history 1"
   [no-query-timestep]="--no-query-timestep"  [modulator-ia3]="--modulator ia3"
   [pool-size-10]="--pool-size 10"  [pool-size-60]="--pool-size 60"
+  [reset-optimizer]="--reset-optimizer"
 )
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks, and its middle block (n_layer // 2) is the first
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
-  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0 steps-2000)
+  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0 steps-2000
+  reset-optimizer)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
