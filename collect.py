@@ -627,8 +627,10 @@ class HoldingExpert:
             return self.expert.get_action(obs[:39].astype(np.float64))
         hand, before = obs[:3], obs[18:21]   # the observation holds the previous frame's too
         if self.at is None:
-            to_goal = (obs[36:39] - obs[11:14]) * [1, 1, 0]   # stick-pull: thermos to goal, in xy
-            self.at = hand + self.beyond * to_goal / max(np.linalg.norm(to_goal), 1e-6)
+            self.at = hand.copy()
+            if self.beyond:   # stick-pull: on along the thermos (obs 11:14) to its goal, in xy
+                to_goal = (obs[36:39] - obs[11:14]) * [1, 1, 0]
+                self.at = hand + self.beyond * to_goal / max(np.linalg.norm(to_goal), 1e-6)
             self.grip = self.expert.get_action(obs[:39].astype(np.float64))[3]
         kp, kd = HOLD_GAINS
         return np.append(np.clip(kp * (self.at - hand) - kd * (hand - before), -1, 1), self.grip)

@@ -5,9 +5,9 @@
 # single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
 # fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
 # and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
-# twice the small preset's 1000 per task, on CW10 and DMC6), or the optimizer (reset-optimizer: a new
-# AdamW for every task, the authors keep one). The defaults' runs are the continual
-# and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
+# twice the small preset's 1000 per task, on CW10 and DMC6), or the optimizer (reset-optimizer: a
+# new AdamW for every task; the authors keep one). The defaults' runs are the continual and
+# single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
 # a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
@@ -26,7 +26,7 @@ declare -A flags=(
   [reset-optimizer]="--reset-optimizer"
 )
 names=("$@")
-# not query-layer-middle: the small base has 2 blocks, and its middle block (n_layer // 2) is the first
+# not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
