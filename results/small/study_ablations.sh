@@ -5,9 +5,9 @@
 # single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
 # fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
 # and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
-# twice the small preset's 1000 per task, on CW10 and DMC6), or the optimizer (reset-optimizer: a
-# new AdamW for every task; the authors keep one). The defaults' runs are the continual and
-# single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
+# twice the small preset's 1000 per task), or the optimizer (reset-optimizer: a new AdamW for
+# every task; the authors keep one), these two on CW10 and DMC6. The defaults' runs are the
+# continual and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
 # a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
@@ -23,7 +23,6 @@ declare -A flags=(
   [query-layer-last]="--query-layer last"  [query-history-1]="--query-history 1"
   [no-query-timestep]="--no-query-timestep"  [modulator-ia3]="--modulator ia3"
   [pool-size-10]="--pool-size 10"  [pool-size-60]="--pool-size 60"
-  [reset-optimizer]="--reset-optimizer"
 )
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
@@ -42,10 +41,12 @@ for n in "${names[@]}"; do
                       python finetune.py --method "$m" --suite "$suite" --history-drop 0 \
                         --out "$out/$n" "${base[@]}"
                     done; done ;;
-    steps-2000) for suite in cw10 dmc6; do
-                  python continual.py --method l2m --suite "$suite" --steps 2000 --out "$out/$n" \
-                    "${base[@]}"
-                done ;;
+    steps-2000|reset-optimizer)
+      step_flags=(--steps 2000); [ "$n" = reset-optimizer ] && step_flags=(--reset-optimizer)
+      for suite in cw10 dmc6; do
+        python continual.py --method l2m --suite "$suite" "${step_flags[@]}" --out "$out/$n" \
+          "${base[@]}"
+      done ;;
     *) [ -n "${flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
        # shellcheck disable=SC2086
        python continual.py --method l2m --suite cw10 ${flags[$n]} --out "$out/$n" "${base[@]}" ;;
