@@ -7,8 +7,8 @@
 # and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
 # twice the small preset's 1000 per task), or the optimizer (reset-optimizer: a new AdamW for
 # every task; the authors keep one), these two on CW10 and DMC6. The defaults' runs are the
-# continual and single-task studies' own. Each ablation has its folder, results/small/runs/ablations/<name>/;
-# a rerun skips every run whose results.json is there.
+# continual and single-task studies' own. Each ablation has its folder,
+# results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
 cd "$(dirname "$0")/../.."
