@@ -8,9 +8,10 @@
 A pure reader of run folders. Every run under --runs is found by its `config.json`, whose "stage"
 says which script wrote it (pretrain, finetune, continual), not by where it lies: seeds and
 ablations live in folders of their own choosing. Only JSON is read (config.json, results.json,
-done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint. An
-unfinished run or a missing part is reported one line each and left out; a corrupt JSON file stops
-the analysis with one line naming it.
+done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint, and
+`--drift RUN`, which prints how far the optimizer moved each L2M modulator after its task, a run's
+state.pt files. An unfinished run or a missing part is reported one line each and left out; a
+corrupt JSON file stops the analysis with one line naming it.
 
 Writes into --out, as Markdown and CSV: `pretrain`, `pretrain_per_task`, `single_task`,
 `single_task_per_task`, `continual`, `continual_per_task`, `ablations`, `sac_collection` (--data);
@@ -955,6 +956,36 @@ def report_tsne(args, out: Path, written: list, notes: list) -> None:
     save(fig, out, f"tsne_{'embedding' if layer == 0 else f'block{layer}'}", written)
 
 
+def modulator_drift(run: Path) -> list[dict]:
+    """How far each task's modulator moved after its own task ended, in an L2M run (LoRA pool):
+    ||dW_later - dW_own|| / ||dW_own||, dW = A B of the key the task trained most (L2M-oracle: the
+    task's index), summed over the targets and blocks, at the end of the next task and at the end
+    of the sequence. Reads the run's state.pt files, which are not committed: a run of your own."""
+    subs = sorted(p for p in run.glob("[0-9][0-9]-*") if (p / "state.pt").exists()
+                  and (p / "done.json").exists() and not p.name.startswith("00-"))
+    if len(subs) < 2:
+        raise collect.UserError(f"{run}: needs the state.pt of two finished tasks (continual.py "
+                                "--method l2m or l2m-oracle, run here: checkpoints are not in git)")
+    states = [torch.load(p / "state.pt", map_location="cpu", weights_only=True) for p in subs]
+    if "peft.modulators.A.q" not in states[0]:
+        raise collect.UserError(f"{run}: no LoRA modulation pool in its state.pt")
+    targets = [k.rsplit(".", 1)[1] for k in states[0] if k.startswith("peft.modulators.A.")]
+
+    def dW(sd, key):  # (n_layer, in, out) per target, flattened together
+        return torch.cat([(sd[f"peft.modulators.A.{t}"][key] @ sd[f"peft.modulators.B.{t}"][key])
+                          .flatten() for t in targets])
+    rows = []
+    for i, sub in enumerate(subs[:-1]):
+        trained = collect.read_json(sub / "done.json").get("keys_trained")
+        key = int(max(trained, key=trained.get)) if trained else i    # the oracle: no keys
+        own = dW(states[i], key)
+        rows.append({"task": sub.name, "key": key, "share": trained[str(key)] if trained else 1.0,
+                     "norm": float(own.norm()),
+                     "drift next": float((dW(states[i + 1], key) - own).norm() / own.norm()),
+                     "drift end": float((dW(states[-1], key) - own).norm() / own.norm())})
+    return rows
+
+
 # --------------------------------------------------------------------------------------------------
 
 def report_collection(data: Path, out: Path, written: list, notes: list) -> None:
@@ -1003,7 +1034,18 @@ def main(argv=None):
     p.add_argument("--tsne-sequences", type=int, default=256,
                    help="sequences of `context` timesteps per task")
     p.add_argument("--seed", type=int, default=0, help="seeds the t-SNE's sequences and projection")
+    p.add_argument("--drift", nargs="+", default=None, metavar="RUN",
+                   help="only print how far each task's modulator moved after its task, for these "
+                   "continual L2M run folders (their state.pt files)")
     args = p.parse_args(argv)
+    if args.drift:
+        for run in map(Path, args.drift):
+            print(f"{run}\n| task | key (share) | norm of A B | drift, next task | drift, end |")
+            print("|---|---|---|---|---|")
+            for r in modulator_drift(run):
+                print(f"| {r['task']} | {r['key']} ({r['share']:.2f}) | {r['norm']:.2f} "
+                      f"| {r['drift next']:.3f} | {r['drift end']:.3f} |")
+        return
     root = Path(args.runs)
     out = Path(args.out)
     if args.resamples < 1 or args.tsne_sequences < 1:

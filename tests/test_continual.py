@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import analyze
 import collect
 import continual
 import pretrain
@@ -67,7 +68,7 @@ def test_one_optimizer_across_the_sequence(base, tmp_path):
     """As the authors (reset_optim_on_switch=False), one AdamW runs through the sequence: its
     moments carry over the switch, so L2M-oracle's modulator 0 still moves while task 2 trains
     modulator 1, and its step count runs on. --reset-optimizer: a new one per task, and
-    modulator 0 stays exactly as task 1 left it."""
+    modulator 0 stays exactly as task 1 left it. analyze.py --drift measures that move."""
     data, ckpt = base
     B = "peft.modulators.B.q"  # zero at the start (B = 0)
     for reset in (False, True):
@@ -80,6 +81,11 @@ def test_one_optimizer_across_the_sequence(base, tmp_path):
         assert s2[B][1].abs().sum() > 0                      # task 2 trains modulator 1
         assert torch.equal(s2[B][0], s1[B][0]) == reset     # the moments move modulator 0
         assert (out / "02-" f"{SEQ[1]}" / "optimizer.pt").exists() != reset
+        drift = analyze.modulator_drift(out)
+        assert [d["key"] for d in drift] == [0] and drift[0]["norm"] > 0
+        assert (drift[0]["drift next"] == 0) == reset and drift[0]["drift end"] >= 0
+    with pytest.raises(collect.UserError, match="state.pt of two finished tasks"):
+        analyze.modulator_drift(tmp_path)
     opt = torch.load(tmp_path / "False" / f"02-{SEQ[1]}" / "optimizer.pt", weights_only=True)
     assert {float(v["step"]) for v in opt["state"].values()} == {8.0}   # 2 tasks x 4 steps
 
