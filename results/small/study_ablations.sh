@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # The ablations of results/small, seed 0, one CPU thread per process, from the shipped base
-# (results/small/model.pt). Each changes one default: L2M's on CW10 (section 3.4; appendices
-# 'Query Representation Ablations', 'Alternative Modulators'; the pool size), LoRA's rank in the
-# single-task study (appendix 'What rank is required in LoRA?'), or the history dropout that
-# fine-tuning inherits from the small base (0.5; history-drop-0: FT and LoRA without it, on CW10
-# and DMC6; not in the paper, whose base has none), or the updates per task (steps-2000: L2M with
-# twice the small preset's 1000 per task), or the optimizer (reset-optimizer: a new AdamW for
-# every task; the authors keep one), these two on CW10 and DMC6. The defaults' runs are the
-# continual and single-task studies' own. Each ablation has its folder,
+# (results/small/model.pt). Each changes one default: L2M's on CW10 (section 3.4; appendices 'Query
+# Representation Ablations', 'Alternative Modulators'; the pool size), LoRA's rank in the
+# single-task study (appendix 'What rank is required in LoRA?') or its learning rate
+# (lora-lr-scale-x: --lr-scale x instead of the small preset's 10, on two tasks of each suite), or
+# the history dropout that fine-tuning inherits from the small base (0.5; history-drop-0: FT and
+# LoRA without it, on CW10 and DMC6; not in the paper, whose base has none), or the updates per task
+# (steps-2000: L2M with twice the small preset's 1000 per task), or the optimizer (reset-optimizer:
+# a new AdamW for every task; the authors keep one), these two on CW10 and DMC6. The defaults' runs
+# are the continual and single-task studies' own. Each ablation has its folder,
 # results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
@@ -29,14 +30,19 @@ names=("$@")
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
-  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 history-drop-0 steps-2000
-  reset-optimizer)
+  lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 lora-lr-scale-30 lora-lr-scale-100
+  history-drop-0
+  steps-2000 reset-optimizer)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
                    python finetune.py --method lora --suite "$suite" --lora-rank "${n#lora-rank-}" \
                      --out "$out/$n" "${base[@]}"
                  done ;;
+    lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
+      python finetune.py --method lora --lr-scale "${n#lora-lr-scale-}" \
+        --tasks hammer-v3,push-wall-v3,ball_in_cup-catch,cartpole-swingup \
+        --out "$out/$n" "${base[@]}" ;;
     history-drop-0) for m in ft lora; do for suite in cw10 dmc6; do
                       python finetune.py --method "$m" --suite "$suite" --history-drop 0 \
                         --out "$out/$n" "${base[@]}"
