@@ -31,8 +31,7 @@ names=("$@")
   query-token-action query-token-state+rtg query-layer-last query-history-1 query-token-reward
   query-token-state+action pool-size-10 pool-size-60
   lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 lora-lr-scale-30 lora-lr-scale-100
-  history-drop-0
-  steps-2000 reset-optimizer)
+  history-drop-0 steps-2000 reset-optimizer)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
