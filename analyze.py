@@ -9,8 +9,8 @@ A pure reader of run folders. Every run under --runs is found by its `config.jso
 says which script wrote it (pretrain, finetune, continual), not by where it lies: seeds and
 ablations live in folders of their own choosing. Only JSON is read (config.json, results.json,
 done.json, metrics.jsonl, which holds every evaluation); only the t-SNE loads a checkpoint, and
-`--drift RUN`, which prints how far the optimizer moved each L2M modulator after its task, a run's
-state.pt files. An unfinished run or a missing part is reported one line each and left out; a
+`--drift RUN` a run's state.pt files (how far the optimizer moved each L2M modulator after its
+task). An unfinished run or a missing part is reported one line each and left out; a
 corrupt JSON file stops the analysis with one line naming it.
 
 Writes into --out, as Markdown and CSV: `pretrain`, `pretrain_per_task`, `single_task`,

@@ -47,9 +47,9 @@ for n in "${names[@]}"; do
                         --out "$out/$n" "${base[@]}"
                     done; done ;;
     steps-2000|reset-optimizer)
-      step_flags=(--steps 2000); [ "$n" = reset-optimizer ] && step_flags=(--reset-optimizer)
+      arm=(--steps 2000); [ "$n" = reset-optimizer ] && arm=(--reset-optimizer)
       for suite in cw10 dmc6; do
-        python continual.py --method l2m --suite "$suite" "${step_flags[@]}" --out "$out/$n" \
+        python continual.py --method l2m --suite "$suite" "${arm[@]}" --out "$out/$n" \
           "${base[@]}"
       done ;;
     *) [ -n "${flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
