@@ -413,7 +413,8 @@ def test_ablation_labels_come_from_changed_fields_and_the_base(tmp_path):
     """A run is labelled by its config.json "changed" ablation fields, by its base model when
     that is not the one most runs of its stage used, and on each task whose dataset is not the one
     most runs of that task used; settings outside ABLATIONS (eval_episodes) and no base at all
-    (ft-mt-scratch) label nothing."""
+    (ft-mt-scratch) label nothing. A run that differs only in --lr-scale is its own arm, not a
+    duplicate of the default's."""
     root = tmp_path / "runs"
     other = {"path": "runs/tiny/pretrain-mt40/ckpt.pt", "sha256": "b" * 64}
     for i, task in enumerate(CW):
@@ -421,18 +422,21 @@ def test_ablation_labels_come_from_changed_fields_and_the_base(tmp_path):
         finetune_run(root / "b" / task, "lora", {task: 0.5}, base=other)
         finetune_run(root / "c" / task, "lora", {task: 0.5}, lora_rank=4, lora_targets="q,v")
         finetune_run(root / "e" / task, "lora", {task: 0.5}, steps=7)
+        finetune_run(root / "f" / task, "lora", {task: 0.5}, lr_scale=30.0)  # not a duplicate
     finetune_run(root / "d", "ft-mt-scratch", {t: 0.5 for t in CW},
                  base={"path": None, "sha256": None}, data={CW[0]: "h1"})
     tables = run_analyze(root, tmp_path / "out", resamples="50")
     assert [r["method"] for r in tables["single_task"]] == [
-        "lora", "lora [lora_rank=4, lora_targets=q,v]", "lora [pretrained=pretrain-mt40]",
-        "lora [steps=7]", "ft-mt-scratch", "ft-mt-scratch [data=other]"]
+        "lora", "lora [lora_rank=4, lora_targets=q,v]", "lora [lr_scale=30.0]",
+        "lora [pretrained=pretrain-mt40]", "lora [steps=7]", "ft-mt-scratch",
+        "ft-mt-scratch [data=other]"]
     labels = {(r["method"], r["task"]) for r in tables["single_task_per_task"]}
     assert {t for m, t in labels if m == "ft-mt-scratch [data=other]"} == {CW[0]}
     rows = tables["ablations"]  # one factor at a time: the two-field run is in no ablation
     assert {(r["field"], r["value"]) for r in rows} == {("pretrained", "pretrain"),
                                                         ("pretrained", "pretrain-mt40"),
-                                                        ("steps", "100"), ("steps", "7")}
+                                                        ("steps", "100"), ("steps", "7"),
+                                                        ("lr_scale", "1.0"), ("lr_scale", "30.0")}
 
 
 # ---- the committed tables are exactly what analyze.py makes from the committed runs ------------
