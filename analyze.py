@@ -959,8 +959,9 @@ def report_tsne(args, out: Path, written: list, notes: list) -> None:
 def modulator_drift(run: Path) -> list[dict]:
     """How far each task's modulator moved after its own task ended, in an L2M run (LoRA pool):
     ||dW_later - dW_own|| / ||dW_own||, dW = A B of the key the task trained most (L2M-oracle: the
-    task's index), summed over the targets and blocks, at the end of the next task and at the end
-    of the sequence. Reads the run's state.pt files, which are not committed: a run of your own."""
+    task's index), one norm over all targets and blocks, at the end of the next task and at the
+    end of the sequence. Reads the run's state.pt files, which are not committed: a run of your
+    own."""
     subs = sorted(p for p in run.glob("[0-9][0-9]-*") if (p / "state.pt").exists()
                   and (p / "done.json").exists() and not p.name.startswith("00-"))
     if len(subs) < 2:

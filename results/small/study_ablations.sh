@@ -24,7 +24,9 @@ declare -A flags=(
   [query-layer-last]="--query-layer last"  [query-history-1]="--query-history 1"
   [no-query-timestep]="--no-query-timestep"  [modulator-ia3]="--modulator ia3"
   [pool-size-10]="--pool-size 10"  [pool-size-60]="--pool-size 60"
+  [steps-2000]="--steps 2000"  [reset-optimizer]="--reset-optimizer"
 )
+declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1)  # the rest of L2M's: CW10 only
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
@@ -46,14 +48,11 @@ for n in "${names[@]}"; do
                       python finetune.py --method "$m" --suite "$suite" --history-drop 0 \
                         --out "$out/$n" "${base[@]}"
                     done; done ;;
-    steps-2000|reset-optimizer)
-      arm=(--steps 2000); [ "$n" = reset-optimizer ] && arm=(--reset-optimizer)
-      for suite in cw10 dmc6; do
-        python continual.py --method l2m --suite "$suite" "${arm[@]}" --out "$out/$n" \
-          "${base[@]}"
-      done ;;
     *) [ -n "${flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
-       # shellcheck disable=SC2086
-       python continual.py --method l2m --suite cw10 ${flags[$n]} --out "$out/$n" "${base[@]}" ;;
+       suites=(cw10); [ -n "${dmc6_too[$n]:-}" ] && suites=(cw10 dmc6)
+       for suite in "${suites[@]}"; do
+         # shellcheck disable=SC2086
+         python continual.py --method l2m --suite "$suite" ${flags[$n]} --out "$out/$n" "${base[@]}"
+       done ;;
   esac
 done
