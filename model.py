@@ -256,7 +256,8 @@ class MDDT(nn.Module):
     def embed(self, states, actions, rewards, rtg, timesteps, act_mask, time=True, mod=None):
         """Inputs as in forward -> (B, T * tokens_per_step, d) token embeddings after the embedding
         LayerNorm, each token type at cfg.slots (the L2M query mean-pools the state tokens,
-        section 2.2). time=False leaves out the timestep embedding; mod['embed']: see ModulatedLinear."""
+        section 2.2). time=False leaves out the timestep embedding; mod['embed']: see
+        ModulatedLinear."""
         B, T, _ = states.shape
         a = self.embed_actions(actions, act_mask[:, None, :].expand(B, T, -1))  # (B, T, 6 or 1, d)
         s = self.state_emb((states - self.state_mean) / self.state_std)[:, :, None]

@@ -10,9 +10,10 @@ settings of appendix 'Pre-training'; evaluation rolls out every task in its real
 
 Writes into --out: `config.json` (stage, run and loop settings, model, tasks), `metrics.jsonl` (one
 JSON object per logged step and per evaluation: per task and aggregated) and `ckpt.pt` (model,
-optimizer, step, RNG states, config; read it with `torch.load(path, weights_only=True)`). `--resume` continues a killed run exactly; SIGTERM (what
-schedulers send before preempting) writes a checkpoint first. Every later stage trains with
-`train`, evaluates with `evaluate` and starts from `load_pretrained`.
+optimizer, step, RNG states, config; read it with `torch.load(path, weights_only=True)`).
+`--resume` continues a killed run exactly; SIGTERM (what schedulers send before preempting)
+writes a checkpoint first. Every later stage trains with `train`, evaluates with `evaluate` and
+starts from `load_pretrained`.
 """
 from __future__ import annotations
 

@@ -208,10 +208,11 @@ def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     res = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
                        tmp_path)
     ev = collect.last_evaluation(tmp_path)
-    assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"} and res["trainable_fraction"] == 1.0
+    assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"}
+    assert res["trainable_fraction"] == 1.0
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert max(m["step"] for m in lines) == 10  # round(8 * 0.625 * 2)
-    assert [m["step"] for m in lines if "eval" in m] == [5, 10]  # 8 / 4 = 2 evaluations, as one task
+    assert [m["step"] for m in lines if "eval" in m] == [5, 10]  # 8 / 4 = 2 evaluations, one task
     state = torch.load(tmp_path / "finetuned.pt", weights_only=True)
     assert (state["pretrained"]["sha256"] is None) == (method == "ft-mt-scratch")
     net = finetune.load_finetuned(tmp_path / "finetuned.pt")
