@@ -683,6 +683,13 @@ def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0
                   "noise_start": noise_start, "noise_end": noise_end, "noise_frac": noise_frac}
 
 
+# Episodes a task for the scripted and expert collectors: 100K transitions, 1/20 of the paper's
+# Meta-World data and 1/10 of its DMControl data (appendix 'Dataset'). Fewer do not suffice at the
+# small preset: single-task FT from the shipped base on 20K transitions, 2000 updates, scored
+# hammer 0.4 and finger-spin 0.07; on 100K, 1.0 and 0.97 (it fits 20K, then fails in closed loop)
+EPISODES = {"metaworld": 500, "dmcontrol": 100}
+
+
 # --------------------------------------------------------------------------------------------------
 # SAC's replay buffer as a dataset (`--policy sac`, the paper's collector)
 
@@ -1252,8 +1259,8 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--out", help="dataset root: writes OUT/<domain>/<task>/ (default: "
                    "data/<preset>)")
     p.add_argument("--episodes", type=int,
-                   help="scripted, expert, random: episodes per task (default: 100 on Meta-World, "
-                   "20 on DMControl, whose episodes are 5x longer: 20K transitions a task)")
+                   help="scripted, expert, random: episodes per task (default: 500 on Meta-World, "
+                   "100 on DMControl, whose episodes are 5x longer: 100K transitions a task)")
     p.add_argument("--steps", type=int, help="sac: environment steps per task (default: the "
                    "preset's)")
     p.add_argument("--eval-every", type=int, default=10_000,
@@ -1353,7 +1360,7 @@ def main(argv=None):
                                      args.eval_every, args.eval_episodes, args.ckpt_every,
                                      args.compile, args.bf16)
         else:
-            episodes = args.episodes or (100 if spec.domain == "metaworld" else 20)
+            episodes = args.episodes or EPISODES[spec.domain]
             prog = Progress(episodes * spec.max_steps, label)
             noise = (args.noise_start, args.noise_end, args.noise_frac)
             if policy == "random":

@@ -192,7 +192,7 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
     cmds = [f"`python collect.py {sel}{flags} --out {data}`" for sel in groups]
     names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
     cost = (" (the paper's SAC: hours per task)" if preset == "paper" else
-            " (scripted and shipped experts: under a minute per task)")
+            " (scripted and shipped experts: about a minute a task)")
     raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks "
                             f"({names}); make them with {' and '.join(cmds)}{cost}")
 

@@ -19,7 +19,7 @@ case "$preset" in
     python collect.py --suite mt50 --policy scripted --episodes 4 --preset tiny
     python collect.py --suite dmc16 --policy random --episodes 1 --preset tiny ;;
   small)  # holding scripted experts for Meta-World, the shipped SAC experts for DMControl
-    python collect.py --suite mt50 --policy scripted --episodes 100 --preset small
+    python collect.py --suite mt50 --policy scripted --preset small
     python collect.py --suite dmc16 --policy expert --preset small ;;
   paper)
     python collect.py --suite mt50+dmc16 --policy sac --preset paper ;;

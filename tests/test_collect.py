@@ -380,6 +380,19 @@ def test_cli_collects_skips_and_survives_a_kill(tmp_path):
     assert r.returncode == 0 and "walker-walk" not in r.stdout
 
 
+def test_default_episodes_make_100k_transitions_a_task(tmp_path, monkeypatch):
+    """Without --episodes each domain gets collect.EPISODES: 100K transitions a task in both (the
+    small preset's data; 20K were too few, see EPISODES). Shrunk here to keep the test quick."""
+    assert {d: n * collect.EPISODE_STEPS[d] for d, n in collect.EPISODES.items()} == {
+        "metaworld": 100_000, "dmcontrol": 100_000}
+    monkeypatch.setattr(collect, "EPISODES", {"metaworld": 3, "dmcontrol": 1})
+    collect.main(["--tasks", "reach,pendulum-swingup", "--policy", "random",
+                  "--out", str(tmp_path)])
+    meta = {t: json.loads((tmp_path / d / t / "meta.json").read_text())
+            for d, t in (("metaworld", "reach-v3"), ("dmcontrol", "pendulum-swingup"))}
+    assert [(m["episodes"], m["transitions"]) for m in meta.values()] == [(3, 600), (1, 1000)]
+
+
 def test_expert_dataset_is_well_above_random():
     """--policy expert: a shipped actor's rollouts score near the authors' data mean, far above a
     random policy (cartpole-balance: random 350, the authors' data mean 939)."""
