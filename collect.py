@@ -31,11 +31,13 @@ import functools
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import re
 import shutil
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -1217,7 +1219,8 @@ def check_args(args) -> None:
     lowest = {"--episodes": (args.episodes, 1, ""), "--steps": (args.steps, 1, ""),
               "--eval-episodes": (args.eval_episodes, 1, " (--eval-every 0 skips evaluation)"),
               "--eval-every": (args.eval_every, 0, " (0: never)"),
-              "--ckpt-every": (args.ckpt_every, 0, " (0: never)"), "--seed": (args.seed, 0, "")}
+              "--ckpt-every": (args.ckpt_every, 0, " (0: never)"), "--seed": (args.seed, 0, ""),
+              "--workers": (args.workers, 1, "")}
     for flag, (value, low, hint) in lowest.items():
         if value is not None and value < low:
             raise UserError(f"{flag} must be at least {low}, got {value}{hint}")
@@ -1285,6 +1288,9 @@ def make_parser() -> ArgumentParser:
                    help="scripted, expert: fraction of the episodes over which the rate falls "
                    "(1: all)")
     p.add_argument("--seed", type=int, default=0, help="seed of the environments and collectors")
+    p.add_argument("--workers", type=int, default=os.cpu_count(),
+                   help="scripted, expert, random: tasks collected at once, one process each "
+                   "(default: this machine's cores); the data are the same for any number")
     p.add_argument("--import", dest="import_path", metavar="PATH",
                    help="convert the authors' released data at PATH instead of collecting")
     p.add_argument("--allow-pickle", action="store_true",
@@ -1298,6 +1304,34 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--check", action="store_true", help="validate every dataset under --out "
                    "(sha256, shapes, values) and print their table instead of collecting")
     return p
+
+
+def collect_task(task: str, policy: str, episodes: int, args, out: Path,
+                 label: str | None) -> None:
+    """Collect one task's dataset into out/<domain>/<task>/ (atomic). label None: no progress line
+    (a worker of --workers; the parent shows the whole run's)."""
+    spec, t0 = task_spec(task), time.time()
+    if policy == "sac":
+        data, info = collect_sac(task, args.steps, args.seed, out, label or task, args.preset,
+                                 args.eval_every, args.eval_episodes, args.ckpt_every,
+                                 args.compile, args.bf16)
+    else:
+        prog = Progress(episodes * spec.max_steps, label) if label else None
+        noise = (args.noise_start, args.noise_end, args.noise_frac)
+        if policy == "random":
+            data, info = collect_random(task, episodes, args.seed, prog)
+        elif policy == "scripted":
+            data, info = collect_scripted(task, episodes, args.seed, *noise, prog, args.hold)
+        else:
+            data, info = collect_expert(task, episodes, args.seed, *noise, prog,
+                                        Path(args.experts))
+    info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
+    for key in ("success_rate", "success_rate_any"):   # Meta-World: last step, any step
+        if key in data:
+            info[key] = data.pop(key)
+    write_dataset(out, task, data, info)
+    # the dataset is complete: SAC's resume state has served
+    shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)
 
 
 def main(argv=None):
@@ -1347,36 +1381,34 @@ def main(argv=None):
         pid = d.name.rsplit("-", 1)[1]
         if pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(d, ignore_errors=True)
+    todo = []
     for i, task in enumerate(tasks):
         if is_complete(out, task):
             print(f"[{i + 1}/{len(tasks)}] {task}: complete, skipped", file=sys.stderr)
-            continue
-        spec = task_spec(task)
-        label = f"[{i + 1}/{len(tasks)}] {task}"
-        t0 = time.time()
-        policy = policy_of(task)
-        if policy == "sac":
-            data, info = collect_sac(task, args.steps, args.seed, out, label, args.preset,
-                                     args.eval_every, args.eval_episodes, args.ckpt_every,
-                                     args.compile, args.bf16)
         else:
-            episodes = args.episodes or EPISODES[spec.domain]
-            prog = Progress(episodes * spec.max_steps, label)
-            noise = (args.noise_start, args.noise_end, args.noise_frac)
-            if policy == "random":
-                data, info = collect_random(task, episodes, args.seed, prog)
-            elif policy == "scripted":
-                data, info = collect_scripted(task, episodes, args.seed, *noise, prog, args.hold)
-            else:
-                data, info = collect_expert(task, episodes, args.seed, *noise, prog,
-                                            Path(args.experts))
-        info.update(seed=args.seed, wall_s=round(time.time() - t0, 1))
-        for key in ("success_rate", "success_rate_any"):   # Meta-World: last step, any step
-            if key in data:
-                info[key] = data.pop(key)
-        write_dataset(out, task, data, info)
-        # the dataset is complete: SAC's resume state has served
-        shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)
+            episodes = args.episodes or EPISODES[domain_of(task)]
+            todo.append((f"[{i + 1}/{len(tasks)}] {task}", task, policy_of(task), episodes))
+    workers = min(args.workers, len(todo))
+    if workers <= 1 or any(job[2] == "sac" for job in todo):   # SAC: one at a time, its threads
+        for label, task, policy, episodes in todo:
+            collect_task(task, policy, episodes, args, out, label)
+    else:   # independent tasks, one process each; the progress counts finished tasks' steps
+        steps = {task: n * EPISODE_STEPS[domain_of(task)] for _, task, _, n in todo}
+        prog, done = Progress(sum(steps.values()), f"{len(todo)} tasks, {workers} workers"), 0
+        prog.update(0, force=True)
+        # spawn: no forked torch or MuJoCo state; one thread each: the experts are small MLPs
+        with ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"),
+                                 initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            jobs = {pool.submit(collect_task, task, policy, n, args, out, None): task
+                    for _, task, policy, n in todo}
+            try:
+                for job in as_completed(jobs):
+                    job.result()   # a worker's UserError ends the run here, as one line
+                    done += steps[jobs[job]]
+                    prog.update(done, f"({jobs[job]} done)", force=True)
+            except BaseException:
+                pool.shutdown(cancel_futures=True)
+                raise
     print(summary_table(out, tasks))
 
 

@@ -393,6 +393,20 @@ def test_default_episodes_make_100k_transitions_a_task(tmp_path, monkeypatch):
     assert [(m["episodes"], m["transitions"]) for m in meta.values()] == [(3, 600), (1, 1000)]
 
 
+def test_workers_collect_the_same_data_as_one_process(tmp_path, capsys):
+    """--workers 2 collects the tasks in two processes at once: the same arrays as one process,
+    one progress line for the whole run, and a worker's error ends the run as one UserError."""
+    for w in (1, 2):
+        collect.main(["--tasks", "reach,pendulum-swingup,push", "--policy", "random",
+                      "--episodes", "2", "--workers", str(w), "--out", str(tmp_path / f"w{w}")])
+    sha = lambda w: {m.parent.name: json.loads(m.read_text())["sha256"]
+                     for m in (tmp_path / f"w{w}").glob("*/*/meta.json")}
+    assert len(sha(1)) == 3 and sha(1) == sha(2)
+    assert "3 tasks, 2 workers 2800/2800 (100%)" in capsys.readouterr().err
+    with pytest.raises(UserError, match="must be at least 1, got 0"):
+        collect.main(["--tasks", "reach", "--policy", "random", "--workers", "0"])
+
+
 def test_expert_dataset_is_well_above_random():
     """--policy expert: a shipped actor's rollouts score near the authors' data mean, far above a
     random policy (cartpole-balance: random 350, the authors' data mean 939)."""
