@@ -1393,7 +1393,7 @@ def main(argv=None):
         for label, task, policy, episodes in todo:
             collect_task(task, policy, episodes, args, out, label)
     else:   # independent tasks, one process each; the progress counts finished tasks' steps
-        steps = {task: n * EPISODE_STEPS[domain_of(task)] for _, task, _, n in todo}
+        steps = {task: n * task_spec(task).max_steps for _, task, _, n in todo}
         prog, done = Progress(sum(steps.values()), f"{len(todo)} tasks, {workers} workers"), 0
         prog.update(0, force=True)
         # spawn: no forked torch or MuJoCo state; one thread each: the experts are small MLPs
