@@ -292,7 +292,8 @@ def add_stage_flags(p, presets: dict, stage: str) -> None:
                    "pretrain/ckpt.pt; for small, if absent, the one that ships: "
                    f"{pretrain.SHIPPED['small'].name})")
     pretrain.add_preset_flag(p, presets, "this stage's settings")
-    p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>)")
+    p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>, "
+                   "where missing tasks are collected first)")
     p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
 
 

@@ -27,7 +27,7 @@ import random
 import signal
 import sys
 import time
-from contextlib import nullcontext
+from contextlib import nullcontext, redirect_stdout
 from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
@@ -52,7 +52,8 @@ class PretrainConfig:
     Defaults: the paper's."""
     suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
     tasks: str | None = flag(None, "comma-separated task names instead of --suite")
-    data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>)")
+    data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>, where "
+                             "missing tasks are collected first)")
     out: str | None = flag(None, "run folder: config.json, metrics.jsonl, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
     model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")
@@ -173,8 +174,11 @@ def to_tensors(batch: dict, device) -> dict:
 
 
 def load_datasets(tasks: list[str], data: str, preset: str | None = None):
-    """Every task's dataset (task -> collect.Dataset), or one UserError naming the missing tasks and
-    the collect.py commands that make them (collect.py skips complete tasks: safe to rerun)."""
+    """Every task's dataset (task -> collect.Dataset). Missing tasks in the default folder
+    data/<preset> are collected here first (collect.py's own progress and ETA; the scripted and
+    shipped experts take about a minute a task); anywhere else, at --preset paper (SAC: hours a
+    task) or under torchrun (every rank would collect), one UserError names the collect.py
+    commands that make them (safe to rerun)."""
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
     if not missing:
@@ -189,12 +193,19 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
     if rest:
         groups[f"--tasks {','.join(rest)}"] = rest
     flags = f" --preset {preset}" if preset and preset != "small" else ""
-    cmds = [f"`python collect.py {sel}{flags} --out {data}`" for sel in groups]
+    cmds = [f"python collect.py {sel}{flags} --out {data}" for sel in groups]
     names = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+    gap = f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks ({names})"
+    default = Path(data) == Path(f"data/{preset or 'small'}")
+    if default and preset != "paper" and os.environ.get("WORLD_SIZE", "1") == "1":  # not torchrun's
+        for cmd in cmds:
+            print(f"{gap}; collecting them: {cmd}", file=sys.stderr, flush=True)
+            with redirect_stdout(sys.stderr):   # stdout stays the stage's results
+                collect.main(cmd.split()[2:])
+        return load_datasets(tasks, data, preset)
     cost = (" (the paper's SAC: hours per task)" if preset == "paper" else
             " (scripted and shipped experts: about a minute a task)")
-    raise collect.UserError(f"{data}: no dataset for {len(missing)} of {len(tasks)} tasks "
-                            f"({names}); make them with {' and '.join(cmds)}{cost}")
+    raise collect.UserError(f"{gap}; make them with {' and '.join(f'`{c}`' for c in cmds)}{cost}")
 
 
 # --------------------------------------------------------------------------------------------------

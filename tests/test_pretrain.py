@@ -240,6 +240,22 @@ def test_two_processes_match_one(data, tmp_path):
     assert collect.last_evaluation(tmp_path / "two")["step"] == 6  # rank 0 evaluated
 
 
+def test_default_data_folder_collects_missing_tasks(tmp_path, monkeypatch, capsys):
+    """A stage run on the default folder data/<preset> collects what it lacks (a new user's first
+    command needs no other); any other folder still names the command and writes nothing."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setitem(collect.EPISODES, "metaworld", 2)   # 400 transitions: seconds, not minutes
+    with pytest.raises(collect.UserError, match="no dataset for 1 of 1 tasks"):
+        pretrain.load_datasets(["reach-v3"], "elsewhere", "tiny")
+    assert not (tmp_path / "elsewhere").exists()
+    datasets = pretrain.load_datasets(["reach-v3"], "data/tiny", "tiny")
+    err = capsys.readouterr().err
+    assert "collecting them: python collect.py --tasks reach-v3 --preset tiny --out data/tiny" in err
+    assert "ETA" in err and len(datasets["reach-v3"]) == 400
+    assert len(pretrain.load_datasets(["reach-v3"], "data/tiny", "tiny")["reach-v3"]) == 400
+    assert "collecting" not in capsys.readouterr().err   # the second time: loaded, not collected
+
+
 def test_bad_input_is_one_line_and_keeps_checkpoints(data, tmp_path):
     out = tmp_path / "run"
     assert cli(*FAST, "--steps", "3", "--data", data, "--out", out).returncode == 0
