@@ -418,13 +418,13 @@ def test_expert_dataset_is_well_above_random():
 
 
 def test_shipped_files_match_the_readme():
-    """Every shipped weight file (the DMControl experts, the small base) has its sha256 in the
+    """Every shipped weight file (the DMControl experts, the small bases) has its sha256 in the
     README, and every file the README lists is shipped."""
     root = Path(__file__).parents[1]
-    row = r"`((?:experts/[\w-]+|results/small/model)\.pt)`\s*\|\s*`([0-9a-f]{64})`"
+    row = r"`((?:experts/[\w-]+|results/[\w-]+/model)\.pt)`\s*\|\s*`([0-9a-f]{64})`"
     listed = dict(re.findall(row, (root / "README.md").read_text()))
     shipped = sorted(p.relative_to(root).as_posix()
-                     for p in [*root.glob("experts/*.pt"), root / "results/small/model.pt"])
+                     for p in [*root.glob("experts/*.pt"), *root.glob("results/*/model.pt")])
     assert sorted(listed) == shipped
     for name, digest in listed.items():
         assert collect.sha256(root / name) == digest, name
