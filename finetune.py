@@ -307,9 +307,9 @@ def stage_paths(args, stage: str) -> tuple[str, str, Path]:
         pretrained = str(shipped)
     if not Path(pretrained).exists():
         raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with "
-                                f"`python pretrain.py --preset {args.preset}` (it names the "
-                                f"collect.py commands for data/{args.preset} if the data is "
-                                "missing), or pass --pretrained")
+                                f"`python pretrain.py --preset {args.preset}` (it collects, "
+                                "or at --preset paper names, the data it lacks), or pass "
+                                "--pretrained")
     out = Path(args.out or f"runs/{args.preset}/{stage}")
     collect.check_writable(out, [out])
     return pretrained, args.data or f"data/{args.preset}", out
