@@ -181,8 +181,9 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
     commands that make them (safe to rerun)."""
     folder = lambda t: Path(data) / collect.task_spec(t).domain / collect.task_spec(t).name
     missing = [t for t in tasks if not (folder(t) / "meta.json").exists()]
+    load = lambda: {t: collect.load_dataset(folder(t)) for t in tasks}
     if not missing:
-        return {t: collect.load_dataset(folder(t)) for t in tasks}
+        return load()
     groups = {}   # a --suite for each whole suite that is missing (the largest first), else --tasks
     for name, members in sorted(collect.SUITES.items(), key=lambda kv: -len(kv[1])):
         covered = {t for g in groups.values() for t in g}
@@ -202,7 +203,7 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
             print(f"{gap}; collecting them: {cmd}", file=sys.stderr, flush=True)
             with redirect_stdout(sys.stderr):   # stdout stays the stage's results
                 collect.main(cmd.split()[2:])
-        return load_datasets(tasks, data, preset)
+        return load()
     cost = (" (the paper's SAC: hours per task)" if preset == "paper" else
             " (scripted and shipped experts: about a minute a task)")
     raise collect.UserError(f"{gap}; make them with {' and '.join(f'`{c}`' for c in cmds)}{cost}")
