@@ -52,8 +52,8 @@ class PretrainConfig:
     Defaults: the paper's."""
     suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
     tasks: str | None = flag(None, "comma-separated task names instead of --suite")
-    data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>, where "
-                             "missing tasks are collected first)")
+    data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>, "
+                             "where missing tasks are collected first)")
     out: str | None = flag(None, "run folder: config.json, metrics.jsonl, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
     model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")

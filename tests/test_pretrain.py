@@ -250,7 +250,8 @@ def test_default_data_folder_collects_missing_tasks(tmp_path, monkeypatch, capsy
     assert not (tmp_path / "elsewhere").exists()
     datasets = pretrain.load_datasets(["reach-v3"], "data/tiny", "tiny")
     err = capsys.readouterr().err
-    assert "collecting them: python collect.py --tasks reach-v3 --preset tiny --out data/tiny" in err
+    assert "collecting them: python collect.py --tasks reach-v3 --preset tiny --out data/tiny" \
+        in err
     assert "ETA" in err and len(datasets["reach-v3"]) == 400
     assert len(pretrain.load_datasets(["reach-v3"], "data/tiny", "tiny")["reach-v3"]) == 400
     assert "collecting" not in capsys.readouterr().err   # the second time: loaded, not collected
