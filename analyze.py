@@ -124,7 +124,7 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 # base model is not the one most runs of its stage used (the cross-domain ablation, appendix
 # 'Cross-domain FT'); 'data' on a task whose dataset is not the one most runs of that task
 # trained on.
-ABLATIONS = ("steps", "lr", "lr_scale", "lora_rank", "lora_targets", "adapter_reduction",
+ABLATIONS = ("steps", "lr", "lr_scale", "lr_schedule", "lora_rank", "lora_targets", "adapter_reduction",
              "prompt_length", "modulator", "pool_size", "query_token", "query_layer",
              "query_history", "query_timestep", "ewc_lambda", "identity_keys", "history_drop",
              "dropout", "reset_optimizer", "pretrained", "data")
@@ -333,7 +333,7 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
     """A run's label on `tasks`, its changed ablation fields and its value of every ABLATIONS field.
     usual: the base most runs of its stage started from ("pretrained") and each task's dataset
     most runs of either stage trained on ("data"); a run on another is labelled so."""
-    settings = {k: cfg["settings"].get(k) for k in ABLATIONS}
+    settings = {k: {**collect.SETTINGS_ADDED, **cfg["settings"]}.get(k) for k in ABLATIONS}
     settings["pretrained"] = base_label(cfg["pretrained"])
     changed = [k for k in ABLATIONS if k in cfg["changed"]]
     sha = cfg["pretrained"]["sha256"]

@@ -1134,6 +1134,11 @@ def read_json(path) -> dict:
                         "was edited: remove that run folder and run it again")
 
 
+# Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
+# the value every run made before them trained with: a config.json without one ran with this.
+SETTINGS_ADDED = {"lr_schedule": "constant"}
+
+
 def read_jsonl(path, upto: int | None = None) -> list[dict]:
     """The records of a .jsonl file (metrics.jsonl; none if it is missing). A torn last line (a run
     killed mid-write) is dropped, a bad line before it is a corrupt file; `upto`: only the records

@@ -393,7 +393,8 @@ def main(argv=None):
     pretrain.add_config_flags(p, ContinualConfig, PRESETS,
                               types={"lr": float, "pool_size": int, "identity_steps": int,
                                      "dropout": float, "history_drop": float},
-                              choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3")})
+                              choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
+                                       "lr_schedule": finetune.LR_SCHEDULES})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
     if any(m not in METHODS for m in methods):

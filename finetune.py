@@ -58,6 +58,9 @@ class AdaptConfig:
                                   "finetune.default_lr; times --lr-scale)", low=0.0)
     lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
                                 "small preset's few updates need a larger step)", low=0.0)
+    lr_schedule: str = flag("constant", "'constant': the authors' (no warm-up, no decay); "
+                                        "'cosine': decays to 0 over each task's updates (not in "
+                                        "the paper: a short run ends on a settled iterate)")
     eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end of each "
                                    "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
@@ -92,6 +95,9 @@ PRESETS = {
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
 
 
+LR_SCHEDULES = ("constant", "cosine")
+
+
 def default_lr(method: str, tasks: list[str] = ()) -> float:
     """The appendix's learning rates: L2M 5e-5 on CW10 and 1e-4 on DMC6; prompt methods and L2P
     1e-3; everything else 1e-4."""
@@ -101,10 +107,12 @@ def default_lr(method: str, tasks: list[str] = ()) -> float:
 
 
 def loop_config(cfg, lr: float, steps: int, evaluate: bool = True) -> pretrain.TrainConfig:
-    """The training loop of every fine-tuning run (finetune.py and continual.py): a constant
-    learning rate (the appendix names no schedule), no warm-up, cfg's batch, evaluation and seed."""
+    """The training loop of every fine-tuning run (finetune.py and continual.py): no warm-up and a
+    constant learning rate, as the authors' (the appendix names no schedule), or with
+    --lr-schedule cosine a decay to 0 over `steps`; cfg's batch, evaluation and seed."""
     return pretrain.TrainConfig(
-        steps=steps, batch_size=cfg.batch_size, lr=lr, min_lr=lr, warmup_steps=0,
+        steps=steps, batch_size=cfg.batch_size, lr=lr, warmup_steps=0,
+        min_lr=lr if cfg.lr_schedule == "constant" else 0.0,
         eval_every=cfg.eval_every, eval_episodes=cfg.eval_episodes if evaluate else 0,
         log_every=max(1, min(100, steps // 20)), ckpt_every=max(1, min(10_000, steps // 4)),
         bf16=cfg.bf16, seed=cfg.seed)
@@ -130,7 +138,7 @@ def check_run_folder(out: Path, record: dict) -> bool:
     old = collect.read_json(out / "config.json")
     diffs = [f"{k} {old.get(k)} there, {record[k]} here" for k in ("stage", "method", "tasks")
              if old.get(k) != record[k]]
-    settings = old.get("settings", {})
+    settings = {**collect.SETTINGS_ADDED, **old.get("settings", {})}
     shown = lambda v: "default" if v is None else v
     diffs += [f"--{k.replace('_', '-')} {shown(settings.get(k))} there, {shown(v)} here"
               for k, v in record["settings"].items() if settings.get(k) != v]
@@ -327,7 +335,8 @@ def main(argv=None):
     p.add_argument("--count-params", action="store_true",
                    help="print trainable parameters as JSON and exit")
     pretrain.add_config_flags(p, FinetuneConfig, PRESETS,
-                              types={"lr": float, "dropout": float, "history_drop": float})
+                              types={"lr": float, "dropout": float, "history_drop": float},
+                              choices={"lr_schedule": LR_SCHEDULES})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]

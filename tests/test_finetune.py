@@ -183,6 +183,30 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
     assert (out / "finetuned.pt").stat().st_mtime_ns == stamp
     config = json.loads((out / "config.json").read_text())
     assert config["stage"] == "finetune" and config["settings"]["lora_rank"] == 8
+    # a run written before --lr-schedule existed trained with a constant rate: reused as that
+    del config["settings"]["lr_schedule"]
+    (out / "config.json").write_text(json.dumps(config))
+    assert finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), out) == first
+    with pytest.raises(collect.UserError, match="--lr-schedule constant there, cosine here"):
+        finetune.run("lora", ["hammer-v3"], dataclasses.replace(cfg, lr_schedule="cosine"),
+                     str(ckpt), str(data), out)
+
+
+def test_lr_schedule_constant_or_cosine(base, tmp_path):
+    """The authors fine-tune at a constant rate; --lr-schedule cosine decays it to 0 over the run's
+    updates (pretrain.lr_at with no warm-up), from the same first value."""
+    data, ckpt = base
+    logged = {}
+    for schedule in finetune.LR_SCHEDULES:
+        cfg = finetune.FinetuneConfig(steps=20, batch_size=8, eval_every=0, eval_episodes=0,
+                                      bf16=False, lr=1e-3, lr_schedule=schedule)
+        finetune.run("ft", ["hammer-v3"], cfg, str(ckpt), str(data), tmp_path / schedule)
+        rows = collect.read_jsonl(tmp_path / schedule / "metrics.jsonl")
+        logged[schedule] = [r["lr"] for r in rows if "lr" in r]
+    assert logged["constant"] == pytest.approx([1e-3] * 20)
+    cosine = logged["cosine"]
+    assert len(cosine) == 20 and cosine[0] == pytest.approx(1e-3, rel=0.05)
+    assert all(a > b for a, b in zip(cosine, cosine[1:])) and cosine[-1] < 2e-5
 
 
 def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
