@@ -1136,7 +1136,7 @@ def read_json(path) -> dict:
 
 # Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
 # the value every run made before them trained with: a config.json without one ran with this.
-SETTINGS_ADDED = {"lr_schedule": "constant"}
+SETTINGS_ADDED = {"lr_schedule": "constant", "state_stats": "base"}
 
 
 def read_jsonl(path, upto: int | None = None) -> list[dict]:

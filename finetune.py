@@ -84,6 +84,10 @@ class FinetuneConfig(AdaptConfig):
     prompt_length: int = flag(25, "tokens of prompt- and prefix-tuning's prompt", low=1)
     prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
     adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
+    state_stats: str = flag("base", "'base': states standardised by the pre-training data's "
+                                    "statistics, as the base model learned them; 'task': by the "
+                                    "fine-tuning data's (not in the paper: under the base's scale "
+                                    "one task's object and goal positions span ~0.1 of a unit)")
 
 
 PRESETS = {
@@ -224,21 +228,23 @@ def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
         raise collect.UserError(f"{path}: parameters {sorted(missing)[:3]} do not match method "
                                 f"{ft['method']}")
     net.load_state_dict(ft["trainable"], strict=False)
+    if "state_norm" in ft:  # (older files: the base's scale, which they trained with)
+        net.set_state_norm(*ft["state_norm"])
     return net
 
 
 def base_model(method: str, pretrained: str, datasets: dict,
                cfg: FinetuneConfig) -> tuple[M.MDDT, str | None]:
     """(the model a run starts from, the sha256 of the weights it inherits). ft-mt-scratch: the
-    pre-trained architecture with fresh weights (its state scale from the fine-tuning data, if the
-    base standardises states), so no sha."""
+    pre-trained architecture with fresh weights, so no sha. If the base standardises states, the
+    fresh model and --state-stats task take the scale from the fine-tuning data."""
     net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
-    if method != "ft-mt-scratch":
-        return net, collect.sha256(pretrained)
-    fresh = M.MDDT(net.cfg)
-    if not torch.all(net.state_std == 1):
-        fresh.set_state_norm(*pretrain.state_stats(list(datasets.values())))
-    return fresh, None
+    standardises = not torch.all(net.state_std == 1)
+    scratch = method == "ft-mt-scratch"
+    net, sha = (M.MDDT(net.cfg), None) if scratch else (net, collect.sha256(pretrained))
+    if standardises and (sha is None or cfg.state_stats == "task"):
+        net.set_state_norm(*pretrain.state_stats(list(datasets.values())))
+    return net, sha
 
 
 def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, data: str, out: Path,
@@ -274,6 +280,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
     ev = pretrain.train(net, peft, datasets, train_cfg, out, record=record,
                         resume=(out / "ckpt.pt").exists())
     state = {"stage": "finetune", "method": method, "trainable": trainable_state(net),
+             "state_norm": (net.state_mean.cpu(), net.state_std.cpu()),  # a buffer: not trained
              "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,
              "pretrained": record["pretrained"]}
     collect.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
@@ -336,7 +343,8 @@ def main(argv=None):
                    help="print trainable parameters as JSON and exit")
     pretrain.add_config_flags(p, FinetuneConfig, PRESETS,
                               types={"lr": float, "dropout": float, "history_drop": float},
-                              choices={"lr_schedule": LR_SCHEDULES})
+                              choices={"lr_schedule": LR_SCHEDULES,
+                                       "state_stats": ("base", "task")})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]

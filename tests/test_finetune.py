@@ -192,6 +192,25 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
                      str(ckpt), str(data), out)
 
 
+@pytest.mark.parametrize("method, stats", [("ft", "base"), ("ft", "task"),
+                                           ("ft-mt-scratch", "base")])
+def test_state_stats_base_or_task(base, tmp_path, method, stats):
+    """Fine-tuning standardises states by the base's statistics; --state-stats task (and the fresh
+    model of ft-mt-scratch) by the fine-tuning data's. finetuned.pt keeps the scale it trained
+    with, so the loaded model acts on the same inputs."""
+    data, ckpt = base
+    base_mean = pretrain.load_pretrained(ckpt).state_mean
+    tasks = ["hammer-v3"] if method == "ft" else ["hammer-v3", "reach-v3"]
+    cfg = finetune.FinetuneConfig(steps=2, batch_size=8, eval_every=0, eval_episodes=0,
+                                  bf16=False, state_stats=stats)
+    finetune.run(method, tasks, cfg, str(ckpt), str(data), tmp_path)
+    net = finetune.load_finetuned(tmp_path / "finetuned.pt")
+    own, _ = pretrain.state_stats([collect.load_dataset(data / "metaworld" / t) for t in tasks])
+    expected = base_mean if (method, stats) == ("ft", "base") else torch.as_tensor(own)
+    assert torch.allclose(net.state_mean, expected.to(net.state_mean.dtype))
+    assert not torch.allclose(base_mean, torch.as_tensor(own, dtype=base_mean.dtype))
+
+
 def test_lr_schedule_constant_or_cosine(base, tmp_path):
     """The authors fine-tune at a constant rate; --lr-schedule cosine decays it to 0 over the run's
     updates (pretrain.lr_at with no warm-up), from the same first value."""

@@ -9,7 +9,8 @@
 # (steps-2000: L2M with twice the small preset's 1000 per task; ft-steps-6000: single-task FT with
 # three times its 2000, evaluated every 1000, on three CW10 and two DMC6 tasks), or the learning-rate
 # schedule (ft-lr-schedule-cosine: single-task FT on CW10 with the rate decayed to 0 over its
-# updates, not the authors' constant one), or the optimizer (reset-optimizer: a new AdamW for every
+# updates, not the authors' constant one; ft-state-stats-task: states standardised by the task's
+# own data, not the base's), or the optimizer (reset-optimizer: a new AdamW for every
 # task; the authors keep one), these two on CW10 and DMC6. The defaults' runs
 # are the continual and single-task studies' own. Each ablation has its folder,
 # results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
@@ -37,7 +38,7 @@ names=("$@")
   query-token-state+action pool-size-10 pool-size-60
   lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 lora-lr-scale-30 lora-lr-scale-100
   history-drop-0 steps-2000 ft-steps-6000 ft-lr-schedule-cosine
-  reset-optimizer)
+  ft-state-stats-task reset-optimizer)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
@@ -50,6 +51,8 @@ for n in "${names[@]}"; do
         --out "$out/$n" "${base[@]}" ;;
     ft-lr-schedule-cosine)
       python finetune.py --method ft --suite cw10 --lr-schedule cosine --out "$out/$n" "${base[@]}" ;;
+    ft-state-stats-task)
+      python finetune.py --method ft --suite cw10 --state-stats task --out "$out/$n" "${base[@]}" ;;
     lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
       python finetune.py --method lora --lr-scale "${n#lora-lr-scale-}" \
         --tasks hammer-v3,push-wall-v3,ball_in_cup-catch,cartpole-swingup \
