@@ -5,15 +5,16 @@
 # single-task study (appendix 'What rank is required in LoRA?') or its learning rate
 # (lora-lr-scale-x: --lr-scale x instead of the small preset's 10, on two tasks of each suite), or
 # the history dropout that fine-tuning inherits from the small base (0.5; history-drop-0: FT and
-# LoRA without it, on CW10 and DMC6; not in the paper, whose base has none), or the updates per task
-# (steps-2000: L2M with twice the small preset's 1000 per task; ft-steps-6000: single-task FT with
-# three times its 2000, evaluated every 1000, on three CW10 and two DMC6 tasks), or the learning-rate
-# schedule (ft-lr-schedule-cosine: single-task FT on CW10 with the rate decayed to 0 over its
-# updates, not the authors' constant one; ft-state-stats-task: states standardised by the task's
-# own data, not the base's), or the optimizer (reset-optimizer: a new AdamW for every
-# task; the authors keep one), these two on CW10 and DMC6. The defaults' runs
-# are the continual and single-task studies' own. Each ablation has its folder,
-# results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
+# LoRA without it, on CW10 and DMC6; not in the paper, whose base has none), or the updates per
+# task (steps-2000: L2M with twice the small preset's 1000 per task; ft-steps-6000: single-task FT
+# with three times its 2000, evaluated every 1000, on three CW10 and two DMC6 tasks), or the
+# learning-rate schedule (ft-lr-schedule-cosine: single-task FT on CW10 with the rate decayed to 0
+# over its updates, not the authors' constant one), or the state scale (ft-state-stats-task: FT on
+# CW10 with states standardised by the task's own data, not the base's), or the optimizer
+# (reset-optimizer: a new AdamW for every task; the authors keep one; this one and steps-2000 on
+# CW10 and DMC6). The defaults' runs are the continual and single-task studies' own. Each ablation
+# has its folder, results/small/runs/ablations/<name>/; a rerun skips every run whose results.json
+# is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -50,7 +51,8 @@ for n in "${names[@]}"; do
         --tasks push-back-v3,shelf-place-v3,push-v3,cheetah-run,walker-walk \
         --out "$out/$n" "${base[@]}" ;;
     ft-lr-schedule-cosine)
-      python finetune.py --method ft --suite cw10 --lr-schedule cosine --out "$out/$n" "${base[@]}" ;;
+      python finetune.py --method ft --suite cw10 --lr-schedule cosine --out "$out/$n" \
+        "${base[@]}" ;;
     ft-state-stats-task)
       python finetune.py --method ft --suite cw10 --state-stats task --out "$out/$n" "${base[@]}" ;;
     lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
