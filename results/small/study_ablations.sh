@@ -9,12 +9,12 @@
 # task (steps-2000: L2M with twice the small preset's 1000 per task; ft-steps-6000: single-task FT
 # with three times its 2000, evaluated every 1000, on three CW10 and two DMC6 tasks), or the
 # learning-rate schedule (ft-lr-schedule-cosine: single-task FT on CW10 with the rate decayed to 0
-# over its updates, not the authors' constant one), or the state scale (ft-state-stats-task: FT on
-# CW10 with states standardised by the task's own data, not the base's), or the optimizer
-# (reset-optimizer: a new AdamW for every task; the authors keep one; this one and steps-2000 on
-# CW10 and DMC6). The defaults' runs are the continual and single-task studies' own. Each ablation
-# has its folder, results/small/runs/ablations/<name>/; a rerun skips every run whose results.json
-# is there.
+# over its updates, not the authors' constant one; lr-schedule-cosine: L2M on CW10, over each
+# task's updates), or the state scale (ft-state-stats-task: FT on CW10 with states standardised by
+# the task's own data, not the base's), or the optimizer (reset-optimizer: a new AdamW for every
+# task; the authors keep one; this one and steps-2000 on CW10 and DMC6). The defaults' runs are the
+# continual and single-task studies' own. Each ablation has its folder,
+# results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -30,6 +30,7 @@ declare -A flags=(
   [no-query-timestep]="--no-query-timestep"  [modulator-ia3]="--modulator ia3"
   [pool-size-10]="--pool-size 10"  [pool-size-60]="--pool-size 60"
   [steps-2000]="--steps 2000"  [reset-optimizer]="--reset-optimizer"
+  [lr-schedule-cosine]="--lr-schedule cosine"
 )
 declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1)  # the rest of L2M's: CW10 only
 names=("$@")
@@ -39,7 +40,7 @@ names=("$@")
   query-token-state+action pool-size-10 pool-size-60
   lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 lora-lr-scale-30 lora-lr-scale-100
   history-drop-0 steps-2000 ft-steps-6000 ft-lr-schedule-cosine
-  ft-state-stats-task reset-optimizer)
+  ft-state-stats-task reset-optimizer lr-schedule-cosine)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
