@@ -11,10 +11,11 @@
 # learning-rate schedule (ft-lr-schedule-cosine: single-task FT on CW10 with the rate decayed to 0
 # over its updates, not the authors' constant one; lr-schedule-cosine: L2M on CW10, over each
 # task's updates), or the state scale (ft-state-stats-task: FT on CW10 with states standardised by
-# the task's own data, not the base's), or the optimizer (reset-optimizer: a new AdamW for every
-# task; the authors keep one; this one and steps-2000 on CW10 and DMC6). The defaults' runs are the
-# continual and single-task studies' own. Each ablation has its folder,
-# results/small/runs/ablations/<name>/; a rerun skips every run whose results.json is there.
+# the task's own data, not the base's; ft-cosine+state-stats-task: both changes), or the optimizer
+# (reset-optimizer: a new AdamW for every task; the authors keep one; this one and steps-2000 on
+# CW10 and DMC6). The defaults' runs are the continual and single-task studies' own. Each ablation
+# has its folder, results/small/runs/ablations/<name>/; a rerun skips every run whose results.json
+# is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -40,7 +41,7 @@ names=("$@")
   query-token-state+action pool-size-10 pool-size-60
   lora-rank-1 lora-rank-4 lora-rank-32 lora-rank-2 lora-rank-16 lora-lr-scale-30 lora-lr-scale-100
   history-drop-0 steps-2000 ft-steps-6000 ft-lr-schedule-cosine
-  ft-state-stats-task reset-optimizer lr-schedule-cosine)
+  ft-state-stats-task ft-cosine+state-stats-task reset-optimizer lr-schedule-cosine)
 for n in "${names[@]}"; do
   case "$n" in
     lora-rank-*) for suite in cw10 dmc6; do
@@ -56,6 +57,9 @@ for n in "${names[@]}"; do
         "${base[@]}" ;;
     ft-state-stats-task)
       python finetune.py --method ft --suite cw10 --state-stats task --out "$out/$n" "${base[@]}" ;;
+    ft-cosine+state-stats-task)  # the two above together
+      python finetune.py --method ft --suite cw10 --lr-schedule cosine --state-stats task \
+        --out "$out/$n" "${base[@]}" ;;
     lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
       python finetune.py --method lora --lr-scale "${n#lora-lr-scale-}" \
         --tasks hammer-v3,push-wall-v3,ball_in_cup-catch,cartpole-swingup \
