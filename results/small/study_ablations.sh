@@ -33,6 +33,9 @@ declare -A flags=(
   [steps-2000]="--steps 2000"  [reset-optimizer]="--reset-optimizer"
   [lr-schedule-cosine]="--lr-schedule cosine"
 )
+declare -A ft_flags=([ft-lr-schedule-cosine]="--lr-schedule cosine"
+  [ft-state-stats-task]="--state-stats task"
+  [ft-cosine+state-stats-task]="--lr-schedule cosine --state-stats task")
 declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1)  # the rest of L2M's: CW10 only
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
@@ -52,14 +55,9 @@ for n in "${names[@]}"; do
       python finetune.py --method ft --steps 6000 \
         --tasks push-back-v3,shelf-place-v3,push-v3,cheetah-run,walker-walk \
         --out "$out/$n" "${base[@]}" ;;
-    ft-lr-schedule-cosine)
-      python finetune.py --method ft --suite cw10 --lr-schedule cosine --out "$out/$n" \
-        "${base[@]}" ;;
-    ft-state-stats-task)
-      python finetune.py --method ft --suite cw10 --state-stats task --out "$out/$n" "${base[@]}" ;;
-    ft-cosine+state-stats-task)  # the two above together
-      python finetune.py --method ft --suite cw10 --lr-schedule cosine --state-stats task \
-        --out "$out/$n" "${base[@]}" ;;
+    ft-lr-schedule-cosine|ft-state-stats-task|ft-cosine+state-stats-task)  # single-task FT on CW10
+      # shellcheck disable=SC2086
+      python finetune.py --method ft --suite cw10 ${ft_flags[$n]} --out "$out/$n" "${base[@]}" ;;
     lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
       python finetune.py --method lora --lr-scale "${n#lora-lr-scale-}" \
         --tasks hammer-v3,push-wall-v3,ball_in_cup-catch,cartpole-swingup \
