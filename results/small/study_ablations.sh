@@ -55,7 +55,8 @@ for n in "${names[@]}"; do
       python finetune.py --method ft --steps 6000 \
         --tasks push-back-v3,shelf-place-v3,push-v3,cheetah-run,walker-walk \
         --out "$out/$n" "${base[@]}" ;;
-    ft-lr-schedule-cosine|ft-state-stats-task|ft-cosine+state-stats-task)  # single-task FT on CW10
+    ft-*)  # the other single-task FT probes on CW10: one of ft_flags
+      [ -n "${ft_flags[$n]:-}" ] || { echo "unknown ablation $n" >&2; exit 2; }
       # shellcheck disable=SC2086
       python finetune.py --method ft --suite cw10 ${ft_flags[$n]} --out "$out/$n" "${base[@]}" ;;
     lora-lr-scale-*)  # a probe: the first two tasks of CW10 and of DMC6
