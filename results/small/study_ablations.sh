@@ -12,10 +12,10 @@
 # over its updates, not the authors' constant one; lr-schedule-cosine: L2M on CW10, over each
 # task's updates), or the state scale (ft-state-stats-task: FT on CW10 with states standardised by
 # the task's own data, not the base's; ft-cosine+state-stats-task: both changes), or the optimizer
-# (reset-optimizer: a new AdamW for every task; the authors keep one; this one and steps-2000 on
-# CW10 and DMC6). The defaults' runs are the continual and single-task studies' own. Each ablation
-# has its folder, results/small/runs/ablations/<name>/; a rerun skips every run whose results.json
-# is there.
+# (reset-optimizer: a new AdamW for every task; the authors keep one; this one, steps-2000 and
+# query-layer-first on CW10 and DMC6). The defaults' runs are the continual and single-task studies'
+# own. Each ablation has its folder, results/small/runs/ablations/<name>/; a rerun skips every run
+# whose results.json is there.
 #   bash results/small/study_ablations.sh [name ...]   # default: all, in the order below
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -36,7 +36,9 @@ declare -A flags=(
 declare -A ft_flags=([ft-lr-schedule-cosine]="--lr-schedule cosine"
   [ft-state-stats-task]="--state-stats task"
   [ft-cosine+state-stats-task]="--lr-schedule cosine --state-stats task")
-declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1)  # the rest of L2M's: CW10 only
+# the rest of L2M's: CW10 only. query-layer-first on DMC6 too: there the embedding-layer query
+# tells the tasks apart less well than the first block's output (results/README.md)
+declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1 [query-layer-first]=1)
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
 [ ${#names[@]} -gt 0 ] || names=(no-query-timestep modulator-ia3 query-layer-first query-token-rtg
