@@ -17,7 +17,8 @@ Writes into --out, as Markdown and CSV: `pretrain`, `pretrain_per_task`, `single
 `single_task_per_task`, `continual`, `continual_per_task`, `ablations`, `sac_collection` (--data);
 as PNG: `pretrain_curves`, `single_task_<suite>`, `score_vs_params`, `learning_curves_<suite>`,
 `continual_<suite>`, `pretrain_retention`, `ablation_<stage>_<suite>_<method>_<field>`,
-`sac_learning_curves`, `tsne_<layer>`; each only when its runs exist. `analyze.json` records the
+`sac_learning_curves`, `tsne_<layer>`, and beside the t-SNE the table `query_separation`; each
+only when its runs exist. `analyze.json` records the
 arguments and the files written, so that the committed tables can be made again exactly.
 
 Aggregates follow the paper (section 3, after Agarwal et al. 2021): the interquartile mean (IQM)
@@ -883,6 +884,13 @@ def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes
 # --------------------------------------------------------------------------------------------------
 # t-SNE task separation of the pre-trained model (appendix 'Task Separation Analysis')
 
+def windows(ds, n: int, context: int, rng, first: int | None = None) -> dict:
+    """n windows of a dataset as the model's keyword inputs (first: see Dataset.sample)."""
+    batch = {k: torch.from_numpy(v) for k, v in ds.sample(n, context, rng, first).items()}
+    batch["act_mask"] = torch.arange(collect.MAX_ACT_DIM) < batch.pop("act_dim")[:, None]
+    return batch
+
+
 @torch.no_grad()
 def tsne_features(net, datasets: dict, layer: int, sequences: int, seed: int = 0) -> dict:
     """token type -> (features (tasks * sequences, d), task index per row): each sequence's hidden
@@ -896,9 +904,7 @@ def tsne_features(net, datasets: dict, layer: int, sequences: int, seed: int = 0
     slots = {**net.cfg.slots, "all": list(range(n))}
     net.eval()
     for i, ds in enumerate(datasets.values()):
-        sample = ds.sample(sequences, net.cfg.context, rng)
-        batch = {k: torch.from_numpy(v) for k, v in sample.items()}
-        batch["act_mask"] = torch.arange(collect.MAX_ACT_DIM) < batch.pop("act_dim")[:, None]
+        batch = windows(ds, sequences, net.cfg.context, rng)
         h = net(**batch, return_hidden=True)[1][layer]
         B, d = h.shape[0], h.shape[-1]
         h = h.view(B, -1, n, d)  # (B, T, tokens per timestep, d)
@@ -954,6 +960,57 @@ def report_tsne(args, out: Path, written: list, notes: list) -> None:
     fig.suptitle(f"t-SNE of the pre-trained MDDT's hidden states ({where}), "
                  f"{args.tsne_sequences} sequences per task")
     save(fig, out, f"tsne_{'embedding' if layer == 0 else f'block{layer}'}", written)
+    report_query_separation(net, Path(args.data), args.tsne_sequences, args.seed, out, written,
+                            notes)
+
+
+EARLY = 16  # an episode's first steps: DMControl's bodies start at rest, unlike most of their data
+
+
+@torch.no_grad()
+def query_separation(net, datasets: dict, layer: int, sequences: int, seed: int = 0) -> dict:
+    """How well L2M's query (eq. 2: KeyPool.query, the state tokens at `layer`) tells the tasks
+    apart, with one key per task placed ideally: at the mean direction of the task's queries over
+    uniform windows, where eq. 4's key term pulls it. -> {"all": the share of uniform windows whose
+    nearest key (cosine, as acting selects) is their own task's, "early": the same for windows
+    starting in an episode's first EARLY steps, "early per task": task -> share}."""
+    rng = np.random.default_rng(seed)
+    pool = M.KeyPool(net.cfg, 1, layer=layer, keys=False)
+    net.eval()
+    unit = lambda q: torch.nn.functional.normalize(q, dim=-1)
+    queries = {name: [unit(pool.query(net, windows(ds, sequences, net.cfg.context, rng, first)))
+                      for ds in datasets.values()] for name, first in (("all", None),
+                                                                       ("early", EARLY))}
+    keys = unit(torch.stack([q.mean(0) for q in queries["all"]]))
+    hits = {name: [float(((q @ keys.T).argmax(1) == i).float().mean()) for i, q in enumerate(qs)]
+            for name, qs in queries.items()}
+    return {"all": float(np.mean(hits["all"])), "early": float(np.mean(hits["early"])),
+            "early per task": dict(zip(datasets, hits["early"]))}
+
+
+def report_query_separation(net, data: Path, sequences: int, seed: int, out: Path,
+                            written: list, notes: list) -> None:
+    """Table query_separation: query_separation on CW10 and on DMC6 at every query layer."""
+    rows = []
+    for suite in ("cw10", "dmc6"):
+        folders = {t: data / collect.domain_of(t) / t for t in collect.resolve_tasks(suite)}
+        datasets = {t: collect.load_dataset(f, verify=False) for t, f in folders.items()
+                    if (f / "meta.json").exists()}
+        if len(datasets) < len(folders):
+            notes.append(f"missing: query separation: {suite} needs all its datasets in {data}")
+            continue
+        for layer in range(net.cfg.n_layer + 1):
+            r = query_separation(net, datasets, layer, sequences, seed)
+            rows.append({"suite": suite, "query layer": "embedding" if layer == 0 else
+                         f"block {layer}", "all windows": r["all"],
+                         f"first {EARLY} steps": r["early"],
+                         "first steps, per task": ", ".join(
+                             f"{t} {v:.2f}" for t, v in r["early per task"].items())})
+    write_table(out, "query_separation", rows, "How well L2M's query tells the tasks apart: the "
+                "share of windows whose nearest key by cosine is their own task's, one key per "
+                "task at the mean direction of its queries (an ideal pool), by the pre-trained "
+                f"model at each query layer; {sequences} windows per task, uniform or starting in "
+                f"an episode's first {EARLY} steps.", written)
 
 
 def modulator_drift(run: Path) -> list[dict]:
@@ -1028,7 +1085,8 @@ def main(argv=None):
     p.add_argument("--data", default=None, help="dataset root (collect.py --out): the SAC learning "
                    "curves, and the sequences of the t-SNE")
     p.add_argument("--tsne-checkpoint", default=None,
-                   help="a pre-training ckpt.pt or model.pt: also draw the t-SNE (needs --data)")
+                   help="a pre-training ckpt.pt or model.pt: also draw the t-SNE and the table "
+                   "query_separation (needs --data)")
     p.add_argument("--tsne-tasks", default="10", help="N: the first N pre-training tasks, domains "
                    "taking turns; or comma-separated task names")
     p.add_argument("--tsne-layer", default="embedding", help="'embedding' or a block 1..n_layer")

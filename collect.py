@@ -407,11 +407,15 @@ class Dataset:
             return PAPER_TARGET_RETURN[paper_name(self.spec.name)]
         return float(self.meta["return_max"])
 
-    def sample(self, n: int, context: int, rng: np.random.Generator) -> dict:
+    def sample(self, n: int, context: int, rng: np.random.Generator,
+               first: int | None = None) -> dict:
         """n windows of `context` consecutive timesteps, uniform over every window that lies inside
-        one episode. Rewards and RTGs are divided by the domain's reward scale (section 2.3); states
-        are padded to 204 dims and actions to 6 (padding is 0; `act_dim` says how many are real)."""
+        one episode (first: only those starting in an episode's first `first` steps). Rewards and
+        RTGs are divided by the domain's reward scale (section 2.3); states are padded to 204 dims
+        and actions to 6 (padding is 0; `act_dim` says how many are real)."""
         valid = self.episode_ends - self.episode_starts - context + 1   # window starts per episode
+        if first is not None:
+            valid = np.minimum(valid, first)
         cum = np.cumsum(valid)
         u = rng.integers(0, cum[-1], size=n)
         ep = np.searchsorted(cum, u, side="right")

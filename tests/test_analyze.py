@@ -528,6 +528,20 @@ def test_tsne_writes_the_figure(tmp_path):
             analyze.main(args + ["--tsne-layer", bad])
 
 
+def test_query_separation_tells_domains_apart(tmp_path):
+    """Meta-World and DMControl states fill different dims of the unified layout: even an untrained
+    model's query tells reach from point_mass nearly always; a task's copy cannot be told from it
+    (half the windows go to the wrong one of the two)."""
+    data, tasks, net, _ = tsne_inputs(tmp_path)
+    datasets = {t: collect.load_dataset(data / collect.domain_of(t) / t) for t in tasks}
+    r = analyze.query_separation(net, {t: datasets[t] for t in ("reach-v3", "point_mass-easy")},
+                                 0, 256)
+    assert r["all"] > 0.9 and r["early"] > 0.9 and list(r["early per task"]) == tasks[::2]
+    r = analyze.query_separation(net, {"a": datasets["reach-v3"], "b": datasets["reach-v3"]},
+                                 1, 256)
+    assert 0.4 < r["all"] < 0.6
+
+
 def test_what_came_from_datasets_stays_on_record_without_them(runs, tmp_path):
     """A clone has the runs but not the datasets: analyze.py there keeps the earlier record of the
     files made from datasets (the t-SNE here) while they are in --out, and drops one removed."""

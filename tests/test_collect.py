@@ -153,6 +153,8 @@ def test_dataset_roundtrip_and_windows(tmp_path):
     np.testing.assert_allclose(b["rtg"][i], rtg, rtol=1e-5)
     np.testing.assert_allclose(b["rewards"][i], data["rewards"][start:start + 5] / 100, rtol=1e-6)
     assert np.all(b["actions"][..., 1:] == 0) and np.all(b["act_dim"] == 1)
+    early = ds.sample(4096, 5, np.random.default_rng(0), first=16)["timesteps"][:, 0]
+    assert np.array_equal(np.unique(early), np.arange(16))  # every early start, and only those
 
 
 def test_corrupt_datasets_name_the_file(tmp_path):
