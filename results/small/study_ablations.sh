@@ -36,8 +36,8 @@ declare -A flags=(
 declare -A ft_flags=([ft-lr-schedule-cosine]="--lr-schedule cosine"
   [ft-state-stats-task]="--state-stats task"
   [ft-cosine+state-stats-task]="--lr-schedule cosine --state-stats task")
-# the rest of L2M's: CW10 only. query-layer-first on DMC6 too: there the embedding-layer query
-# tells the tasks apart less well than the first block's output (results/README.md)
+# the rest of L2M's: CW10 only. query-layer-first on DMC6 too: DMC6's queries are told apart worst
+# at the start of an episode (results/small/query_separation.md), the first block's a little less
 declare -A dmc6_too=([steps-2000]=1 [reset-optimizer]=1 [query-layer-first]=1)
 names=("$@")
 # not query-layer-middle: the small base has 2 blocks; its middle block (n_layer // 2) is the first
