@@ -270,7 +270,8 @@ class SequenceRun:
     scores: dict    # task -> its score at the end (the matrix's last row)
     learned: dict   # task -> its score right after its own training (the matrix's diagonal)
     forgetting: dict  # task -> learned minus at the end
-    keys: dict      # task -> {"trained", "acting"}: a pool's selected keys and their shares
+    keys: dict      # task -> {"trained", "learned", "acting"}: a pool's selected keys and their
+    # shares while training on the task, acting right after it, and acting at the end
     ret: float | None  # mean return at the end
     ret_forgetting: float | None  # the mean forgetting in returns, from each task's evaluation
     fraction: float | None
@@ -372,15 +373,32 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
     labels = label_of(cfg, usual, tasks)
     matrix, returns = collect.performance_matrix(run, tasks)   # and in returns: what 0s hide
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
+    keys = res.get("keys", {})
+    for i, t in enumerate(tasks):   # a pool: the keys each task acted with right after it
+        if t in keys:
+            keys[t]["learned"] = collect.last_evaluation(run / f"{i + 1:02d}-{t}")["tasks"][t].get(
+                "keys", {})
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
                         scores=dict(zip(tasks, map(or_nan, matrix[-1]))),
                         learned=dict(zip(tasks, map(or_nan, np.diag(matrix)))),
                         forgetting=dict(zip(tasks, map(or_nan, np.diag(matrix) - matrix[-1]))),
-                        keys=res.get("keys", {}),
+                        keys=keys,
                         ret=res.get("mean_return"), ret_forgetting=ret_forgetting,
                         fraction=res.get("trainable_fraction"),
                         before=retention(run.parent / "pretrain_before.json"),
                         after=retention(run / "pretrain_after.json"), path=name)]
+
+
+def key_columns(keys: dict) -> dict:
+    """A pool's keys of one task (SequenceRun.keys[task]) -> the per-task table's key columns."""
+    trained = keys.get("trained") or {}   # none for L2M-oracle, which routes by the task's name
+    own = lambda acting: (sum(v for k, v in acting.items() if k in trained)
+                          if acting and trained else float("nan"))
+    return {"keys training": collect.top_keys(trained),
+            "keys acting, learned": collect.top_keys(keys.get("learned")),
+            "keys acting, end": collect.top_keys(keys.get("acting")),
+            "on its keys, learned": own(keys.get("learned")), "on its keys, end": own(
+                keys.get("acting"))}
 
 
 def retention(path: Path) -> dict | None:
@@ -759,9 +777,7 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
         task_rows += [{"suite": g.suite, "method": g.label, "seed": r.seed, "task": t,
                        "learned": r.learned[t], "final score": r.scores[t],
                        "forgetting": r.forgetting[t],
-                       "keys training": collect.top_keys(r.keys.get(t, {}).get("trained")),
-                       "keys acting": collect.top_keys(r.keys.get(t, {}).get("acting"))}
-                      for r in g.runs for t in r.tasks]
+                       **key_columns(r.keys.get(t, {}))} for r in g.runs for t in r.tasks]
     write_table(out, "continual", rows, "Continual fine-tuning (section 3.3): score on every task "
                 "after the last one, what each task scored right after its own training (learned: "
                 "the performance matrix's diagonal), forgetting (learned minus at the end), "
@@ -769,8 +785,10 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
                 "before/after (--eval-pretrain). " + ci_note(resamples), written)
     write_table(out, "continual_per_task", task_rows, "Continual fine-tuning, per task and seed: "
                 "learned (right after its own training), at the end, forgetting; for the pools, "
-                "the keys the task selected while training on it and while acting at the end "
-                "(key (share), the three most selected).", written)
+                "the keys the task selected while training on it, while acting right after it "
+                "(learned) and at the end (key (share), the three most selected), and the share "
+                "of its acting steps on keys it trained: acting selects by similarity alone, "
+                "without eq. 3's count penalty.", written)
     for suite in PAPER_SUITES:
         have = {r.method for r in recs if r.suite == suite and not r.changed}
         absent = [m for m in PAPER_CONTINUAL[suite] if m not in have]

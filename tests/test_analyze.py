@@ -152,6 +152,8 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
         sub.mkdir()
         ev = {"aggregate": {"mean_return": float(returns[i].mean())},
               "tasks": {u: result(u, matrix[i, j], returns[i, j]) for j, u in enumerate(tasks)}}
+        if t in (keys or {}):   # the keys task t acted with right after its training
+            ev["tasks"][t]["keys"] = keys[t].get("learned", {})
         (sub / "done.json").write_text(json.dumps({"task": t}))
         write_metrics(sub, {i + 1: ev})
     if not finished:
@@ -161,7 +163,8 @@ def continual_run(run: Path, method: str, tasks: list, matrix, seed=0, retention
            "final": float(matrix[-1].mean()), "forgetting": dict(zip(tasks, forgetting.tolist())),
            "mean_forgetting": float(forgetting.mean()), "mean_return": float(returns[-1].mean()),
            "trainable_params": 10, "trainable_fraction": 0.01, "wall_s": 1.0,
-           **({"keys": keys} if keys else {})}
+           **({"keys": {t: {k: v for k, v in shares.items() if k != "learned"}
+                        for t, shares in keys.items()}} if keys else {})}
     if retention:   # the pre-training tasks scored before (beside the runs) and after
         for path, success, score in ((run.parent / "pretrain_before.json", 0.6, 0.9),
                                      (run / "pretrain_after.json", 0.3, 0.5)):
@@ -277,7 +280,9 @@ def test_table_numbers_by_hand(tmp_path):
     matrix = np.ones((10, 10))
     matrix[-1] = [0, 0, 0, 0, 0, 0.5, 0.6, 0.7, 0.8, 1.0]
     continual_run(root / "cl" / "l2m", "l2m", cw10, matrix,
-                  keys={cw10[0]: {"trained": {"3": 0.9, "4": 0.1}, "acting": {"3": 1.0}}})
+                  keys={cw10[0]: {"trained": {"3": 0.9, "4": 0.1}, "learned": {"7": 0.6, "4": 0.4},
+                                  "acting": {"3": 1.0}},
+                        cw10[2]: {"trained": {"5": 1.0}, "learned": {"5": 1.0}, "acting": {}}})
     tables = run_analyze(root, tmp_path / "out", resamples="500")
     (lora,) = tables["single_task"]
     assert float(lora["score IQM [95% CI]"]) == pytest.approx(0.5)
@@ -293,7 +298,11 @@ def test_table_numbers_by_hand(tmp_path):
     rows = {r["task"]: r for r in tables["continual_per_task"]}
     assert [float(rows[t]["learned"]) for t in cw10] == [1.0] * 10
     assert rows[cw10[0]]["keys training"] == "3 (0.90), 4 (0.10)"   # results.json's keys
-    assert rows[cw10[0]]["keys acting"] == "3 (1.00)" and rows[cw10[1]]["keys training"] == ""
+    assert rows[cw10[0]]["keys acting, end"] == "3 (1.00)" and rows[cw10[1]]["keys training"] == ""
+    assert rows[cw10[0]]["keys acting, learned"] == "7 (0.60), 4 (0.40)"   # its own evaluation's
+    assert float(rows[cw10[0]]["on its keys, learned"]) == pytest.approx(0.4)   # key 4 of 3, 4
+    assert float(rows[cw10[0]]["on its keys, end"]) == 1.0
+    assert float(rows[cw10[2]]["on its keys, learned"]) == 1.0   # read from 03-<task>'s evaluation
 
 
 def test_pretrain_tables_give_both_dmc_normalizations(tmp_path):
