@@ -203,7 +203,8 @@ def aggregate(by_task: dict, resamples: int) -> CI | None:
     strata = _strata(by_task)
     if not strata:
         return None
-    groups = strata if any(len(s) > 1 for s in strata) else [np.concatenate(strata)]
+    groups = (dict(enumerate(strata)) if any(len(s) > 1 for s in strata)
+              else {"all": np.concatenate(strata)})
     return CI(iqm(np.concatenate(strata)), *stratified_bootstrap_ci(groups, resamples))
 
 

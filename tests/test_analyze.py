@@ -63,6 +63,9 @@ def test_resampling_stays_within_each_task():
                           analyze.bootstrap_iqms(dict(enumerate(grid)), 100))
     ragged = analyze.bootstrap_iqms({"a": [0.1, 0.5, np.nan], "b": [0.3]}, 200)
     assert np.all((ragged >= 0.1) & (ragged <= 0.5))
+    # a table row where some tasks have more seeds than others (a study under way)
+    ci = analyze.aggregate({"a": [0.1, 0.5], "b": [0.3], "c": [0.9]}, 200)
+    assert ci.low <= analyze.iqm([0.1, 0.5, 0.3, 0.9]) <= ci.high and ci.low < ci.high
 
 
 # ---- run folders in the stages' format, written as JSON ------------------------------------------
