@@ -197,13 +197,13 @@ def stratified_bootstrap_ci(scores_by_task, resamples: int = 50_000, alpha: floa
 
 
 def aggregate(by_task: dict, resamples: int) -> CI | None:
-    """The IQM over tasks x seeds and its interval, or None without scores. With one seed per task a
-    stratified bootstrap has nothing to resample (its interval is the point), so then the tasks are
-    resampled."""
+    """The IQM over tasks x seeds and its interval, or None without scores. A task of one seed
+    leaves a stratified bootstrap nothing to resample there (it would take that score as exact),
+    so unless every task has two seeds or more, all scores are resampled as one stratum."""
     strata = _strata(by_task)
     if not strata:
         return None
-    groups = (dict(enumerate(strata)) if any(len(s) > 1 for s in strata)
+    groups = (dict(enumerate(strata)) if all(len(s) > 1 for s in strata)
               else {"all": np.concatenate(strata)})
     return CI(iqm(np.concatenate(strata)), *stratified_bootstrap_ci(groups, resamples))
 
@@ -512,7 +512,8 @@ def write_table(out: Path, name: str, rows: list[dict], note: str, written: list
 
 def ci_note(resamples: int) -> str:
     return (f"IQM over tasks x seeds, [95% CI] of a stratified bootstrap ({resamples} resamples: "
-            "seeds within each task; with one seed per task the tasks are resampled instead). "
+            "seeds within each task; unless every task has two seeds or more, all scores as "
+            "one stratum). "
             "'mean': the mean over tasks x seeds, the statistic of the paper's appendix tables, "
             "beside which 'paper mean' stands.")
 

@@ -63,9 +63,12 @@ def test_resampling_stays_within_each_task():
                           analyze.bootstrap_iqms(dict(enumerate(grid)), 100))
     ragged = analyze.bootstrap_iqms({"a": [0.1, 0.5, np.nan], "b": [0.3]}, 200)
     assert np.all((ragged >= 0.1) & (ragged <= 0.5))
-    # a table row where some tasks have more seeds than others (a study under way)
-    ci = analyze.aggregate({"a": [0.1, 0.5], "b": [0.3], "c": [0.9]}, 200)
-    assert ci.low <= analyze.iqm([0.1, 0.5, 0.3, 0.9]) <= ci.high and ci.low < ci.high
+    # a table row where some tasks have more seeds than others (a study under way): one stratum,
+    # as wide as the same scores of one seed each would give
+    ragged = {"a": [0.1, 0.5], "b": [0.3], "c": [0.9]}
+    ci = analyze.aggregate(ragged, 200)
+    assert ci.low <= analyze.iqm([0.1, 0.5, 0.3, 0.9]) <= ci.high
+    assert ci == analyze.aggregate({i: [x] for i, x in enumerate([0.1, 0.5, 0.3, 0.9])}, 200)
 
 
 # ---- run folders in the stages' format, written as JSON ------------------------------------------
