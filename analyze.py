@@ -18,8 +18,8 @@ Writes into --out, as Markdown and CSV: `pretrain`, `pretrain_per_task`, `single
 as PNG: `pretrain_curves`, `single_task_<suite>`, `score_vs_params`, `learning_curves_<suite>`,
 `continual_<suite>`, `pretrain_retention`, `ablation_<stage>_<suite>_<method>_<field>`,
 `sac_learning_curves`, `tsne_<layer>`, and beside the t-SNE the table `query_separation`; each
-only when its runs exist. `analyze.json` records the
-arguments and the files written, so that the committed tables can be made again exactly.
+only when its runs exist. `analyze.json` records the arguments and the files written, so that the
+committed tables can be made again exactly.
 
 Aggregates follow the paper (section 3, after Agarwal et al. 2021): the interquartile mean (IQM)
 over tasks x seeds with a 95% stratified bootstrap confidence interval (50K resamples). The paper's
@@ -513,9 +513,8 @@ def write_table(out: Path, name: str, rows: list[dict], note: str, written: list
 def ci_note(resamples: int) -> str:
     return (f"IQM over tasks x seeds, [95% CI] of a stratified bootstrap ({resamples} resamples: "
             "seeds within each task; unless every task has two seeds or more, all scores as "
-            "one stratum). "
-            "'mean': the mean over tasks x seeds, the statistic of the paper's appendix tables, "
-            "beside which 'paper mean' stands.")
+            "one stratum). 'mean': the mean over tasks x seeds, the statistic of the paper's "
+            "appendix tables, beside which 'paper mean' stands.")
 
 
 def paper_order(label: str):
