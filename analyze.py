@@ -903,6 +903,13 @@ def report_ablations(runs: dict, out: Path, resamples: int, written: list, notes
 # --------------------------------------------------------------------------------------------------
 # t-SNE task separation of the pre-trained model (appendix 'Task Separation Analysis')
 
+def task_datasets(data: Path, tasks: list) -> dict:
+    """task -> its dataset under the collect.py root `data`, for the tasks collected there."""
+    folders = {t: data / collect.domain_of(t) / t for t in tasks}
+    return {t: collect.load_dataset(f, verify=False) for t, f in folders.items()
+            if (f / "meta.json").exists()}
+
+
 def windows(ds, n: int, context: int, rng, first: int | None = None) -> dict:
     """n windows of a dataset as the model's keyword inputs (first: see Dataset.sample)."""
     batch = {k: torch.from_numpy(v) for k, v in ds.sample(n, context, rng, first).items()}
@@ -954,13 +961,9 @@ def report_tsne(args, out: Path, written: list, notes: list) -> None:
         tasks = [t for turn in zip_longest(*per_domain) for t in turn if t][: int(args.tsne_tasks)]
     else:
         tasks = [collect.canonical_task(t) for t in args.tsne_tasks.split(",")]
-    datasets = {}
-    for t in tasks:
-        folder = Path(args.data) / collect.domain_of(t) / t
-        if (folder / "meta.json").exists():
-            datasets[t] = collect.load_dataset(folder, verify=False)
-        else:
-            notes.append(f"missing: t-SNE: no dataset {folder}; {t} left out")
+    datasets = task_datasets(Path(args.data), tasks)
+    notes += [f"missing: t-SNE: no dataset of {t} in {args.data}; left out"
+              for t in tasks if t not in datasets]
     if len(datasets) < 2:
         notes.append("missing: t-SNE needs datasets of at least two tasks")
         return
@@ -1012,10 +1015,9 @@ def report_query_separation(net, data: Path, sequences: int, seed: int, out: Pat
     """Table query_separation: query_separation on CW10 and on DMC6 at every query layer."""
     rows = []
     for suite in ("cw10", "dmc6"):
-        folders = {t: data / collect.domain_of(t) / t for t in collect.resolve_tasks(suite)}
-        datasets = {t: collect.load_dataset(f, verify=False) for t, f in folders.items()
-                    if (f / "meta.json").exists()}
-        if len(datasets) < len(folders):
+        tasks = collect.resolve_tasks(suite)
+        datasets = task_datasets(data, tasks)
+        if len(datasets) < len(tasks):
             notes.append(f"missing: query separation: {suite} needs all its datasets in {data}")
             continue
         for layer in range(net.cfg.n_layer + 1):
