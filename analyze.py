@@ -372,13 +372,12 @@ def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> li
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
     tasks = res["tasks"]
     labels = label_of(cfg, usual, tasks)
-    matrix, returns = collect.performance_matrix(run, tasks)   # and in returns: what 0s hide
+    evals = collect.sequence_evaluations(run, tasks)
+    matrix, returns = collect.performance_matrix(evals, tasks)   # and in returns: what 0s hide
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
-    keys = res.get("keys", {})
-    for i, t in enumerate(tasks):   # a pool: the keys each task acted with right after it
-        if t in keys:
-            keys[t]["learned"] = collect.last_evaluation(run / f"{i + 1:02d}-{t}")["tasks"][t].get(
-                "keys", {})
+    # a pool's keys per task, and those it acted with right after its training (its evaluation's)
+    keys = {t: {**shares, "learned": ev["tasks"][t].get("keys", {})}
+            for t, ev in zip(tasks, evals) if (shares := res.get("keys", {}).get(t)) is not None}
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
                         scores=dict(zip(tasks, map(or_nan, matrix[-1]))),
                         learned=dict(zip(tasks, map(or_nan, np.diag(matrix)))),
@@ -393,13 +392,17 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
 def key_columns(keys: dict) -> dict:
     """A pool's keys of one task (SequenceRun.keys[task]) -> the per-task table's key columns."""
     trained = keys.get("trained") or {}   # none for L2M-oracle, which routes by the task's name
-    own = lambda acting: (sum(v for k, v in acting.items() if k in trained)
-                          if acting and trained else float("nan"))
+
+    def own(acting):   # the share of acting steps on keys the task trained
+        if not (acting and trained):
+            return float("nan")
+        return sum(v for k, v in acting.items() if k in trained)
+
     return {"keys training": collect.top_keys(trained),
             "keys acting, learned": collect.top_keys(keys.get("learned")),
             "keys acting, end": collect.top_keys(keys.get("acting")),
-            "on its keys, learned": own(keys.get("learned")), "on its keys, end": own(
-                keys.get("acting"))}
+            "on its keys, learned": own(keys.get("learned")),
+            "on its keys, end": own(keys.get("acting"))}
 
 
 def retention(path: Path) -> dict | None:

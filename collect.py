@@ -1168,12 +1168,16 @@ def last_evaluation(run) -> dict | None:
     return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
 
 
-def performance_matrix(run, tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """A continual run's performance matrix (row i: every task scored after training on task i,
-    the paper's metrics) and the same in returns, from each task's evaluation in run/NN-<task>/."""
-    evals = [last_evaluation(Path(run) / f"{i + 1:02d}-{t}")["tasks"] for i, t in enumerate(tasks)]
-    return (np.array([[task_score(t, ev[t]) for t in tasks] for ev in evals]),
-            np.array([[ev[t]["return"] for t in tasks] for ev in evals]))
+def sequence_evaluations(run, tasks: list[str]) -> list[dict]:
+    """A continual run's evaluation after each task i (last_evaluation of run/NN-<task>/)."""
+    return [last_evaluation(Path(run) / f"{i + 1:02d}-{t}") for i, t in enumerate(tasks)]
+
+
+def performance_matrix(evals: list[dict], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A continual run's performance matrix from its sequence_evaluations (row i: every task scored
+    after training on task i, the paper's metrics) and the same in returns."""
+    return (np.array([[task_score(t, ev["tasks"][t]) for t in tasks] for ev in evals]),
+            np.array([[ev["tasks"][t]["return"] for t in tasks] for ev in evals]))
 
 
 def read_checkpoint(path, device="cpu") -> dict:

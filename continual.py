@@ -242,8 +242,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
               + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
               file=sys.stderr)
     # The paper's metrics: the final average and forgetting; the pre-training tasks after
-    m = collect.performance_matrix(out, tasks)[0]
-    last = collect.last_evaluation(out / f"{len(tasks):02d}-{tasks[-1]}")
+    evals = collect.sequence_evaluations(out, tasks)
+    m, last = collect.performance_matrix(evals, tasks)[0], evals[-1]
     results.update(matrix=m.tolist(), final=float(m[-1].mean()),
                    forgetting=dict(zip(tasks, forgetting(m).tolist())),
                    mean_forgetting=float(forgetting(m).mean()),
