@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The continual study of results/small: all ten methods on CW10 and on DMC6, preset small, one CPU
-# thread per process, from the shipped base (results/small/model.pt). ft, ewc, l2p-pt
-# and L2M with the paper's 100 identity keys also score the pre-training tasks before and after
-# (retention, at seed 0 only: the 'before' score alone costs ~45 CPU-min a seed; it is computed once
-# and shared by both suites). Runs go to
+# thread per process, from the shipped base (results/small/model.pt). ft, ewc and L2M with the
+# paper's 100 identity keys also score the pre-training tasks before and after (retention, at seed 0
+# only: the 'before' score alone costs ~45 CPU-min a seed; it is computed once and shared by both
+# suites). Runs go to
 # results/small/runs/continual/<suite>/<method>/ (seed k > 0: continual-s<k>/); their small JSON
 # outputs are committed as they finish, and a rerun skips every run whose results.json is there.
 #   bash results/small/study_continual.sh [suite] [method ...]   # default: cw10 then dmc6, all methods
@@ -32,8 +32,8 @@ for seed in ${SEEDS:-0}; do
       case "$m" in
         l2m+identity) python continual.py --method l2m "${run[@]}" --eval-pretrain \
                         --identity-keys 100 ;;
-        ft|ewc|l2p-pt) retain=(); [ "$seed" -eq 0 ] && retain=(--eval-pretrain)
-                       python continual.py --method "$m" "${run[@]}" "${retain[@]}" ;;
+        ft|ewc) retain=(); [ "$seed" -eq 0 ] && retain=(--eval-pretrain)
+                python continual.py --method "$m" "${run[@]}" "${retain[@]}" ;;
         *) python continual.py --method "$m" "${run[@]}" ;;
       esac
     done
