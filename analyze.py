@@ -376,8 +376,9 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
     matrix, returns = collect.performance_matrix(evals, tasks)   # and in returns: what 0s hide
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     # a pool's keys per task, and those it acted with right after its training (its evaluation's)
-    keys = {t: {**shares, "learned": ev["tasks"][t].get("keys", {})}
-            for t, ev in zip(tasks, evals) if (shares := res.get("keys", {}).get(t)) is not None}
+    pool = res.get("keys", {})
+    keys = {t: {**pool[t], "learned": ev["tasks"][t].get("keys", {})}
+            for t, ev in zip(tasks, evals) if t in pool}
     return [SequenceRun(**labels, suite=sequence_of(tasks), tasks=tasks,
                         scores=dict(zip(tasks, map(or_nan, matrix[-1]))),
                         learned=dict(zip(tasks, map(or_nan, np.diag(matrix)))),
