@@ -816,7 +816,8 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
 # DMControl experts. The paper's data is SAC's replay buffer after 1M steps, many CPU-hours a task.
 # Instead, SAC trains once per task until its deterministic return passes the authors'
 # data mean, its actor ships in experts/ (fp16, weights only), and `--policy expert` rolls it out
-# under the scripted collector's noise schedule: a task's dataset in seconds, the same on any CPU.
+# under the scripted collector's noise schedule: a task's dataset in seconds. Its float32 actor
+# rounds as the CPU's kernels do, so two CPU models may write two datasets (Meta-World's are one).
 
 EXPERTS = Path(__file__).resolve().parent / "experts"
 # 2 hidden layers (standard SAC) instead of the paper's 3: twice the updates/s on a CPU core
