@@ -343,7 +343,7 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
     if sha and sha != usual["pretrained"]:  # no base (ft-mt-scratch) is its method, not an ablation
         changed.append("pretrained")
     data = cfg.get("data", {})
-    if any(data.get(t) != usual["data"].get(t) for t in tasks):  # e.g. collected in fp32, not bf16
+    if any(data.get(t) != usual["data"].get(t) for t in tasks):  # e.g. collected on another CPU
         settings["data"] = "other"
         changed.append("data")
     label = ", ".join(f"{k}={settings[k]}" for k in changed)
