@@ -17,8 +17,8 @@ with the small preset's recipe and reports closed-loop success:
 
     python bench.py --only learn --tasks reach-v3,push-v3 [--set steps=3000,history_drop=0]
 
-Speed figures headline the dtype that training and evaluation use on this CPU (bf16 only where
-native).
+Training speed figures headline the dtype training uses on this CPU (bf16 only where native);
+evaluation acts in fp32 everywhere.
 """
 import dataclasses
 import functools
@@ -353,16 +353,14 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
 
 
 def used_dtype() -> str:
-    """What training and evaluation run in on this CPU: bf16 where it is native (AMX/AVX512-BF16),
-    else fp32."""
+    """What training runs in on this CPU: bf16 where it is native (AMX/AVX512-BF16), else fp32."""
     return "bf16" if collect.bf16_available(torch.device("cpu")) else "fp32"
 
 
 def bench_decode(size="small", n_envs=50):
     """One environment step's actions for n_envs environments: batched KV-cached `act` against one
     environment at a time recomputing the whole context for every action dim (how the authors' code
-    acts), both in fp32 and both under bf16 autocast (evaluate()'s default where AMX or a GPU has
-    bf16)."""
+    acts), in fp32 (what evaluate() acts in) and, where bf16 is native, under bf16 autocast."""
     import model as M
     net = M.MDDT(M.config_for(size)).eval()
     B, T = n_envs, 5
@@ -383,9 +381,7 @@ def bench_decode(size="small", n_envs=50):
     ctx = T * M.TOKENS_PER_STEP
     # full window per dim vs 38-token prefix + k-1 actions
     out["token_rows_ratio"] = k * ctx / (ctx - 7 + k - 1)
-    out["dtype_used"] = used_dtype()
-    # the headline: the dtype evaluation uses on this CPU
-    out["speedup"] = out[f"{used_dtype()}_speedup"]
+    out["speedup"] = out["fp32_speedup"]   # the headline: evaluation acts in fp32
     return out
 
 
@@ -408,15 +404,10 @@ def bench_eval(size="small", tasks=("reach-v3", "push-v3", "window-close-v3", "d
             vec.step(np.random.uniform(-1, 1, (len(names), collect.MAX_ACT_DIM)))
     sim = steps * timed(raw, min_time=0.1)
     out = {"size": size, "envs": len(names), "sim_steps_per_s": sim}
-    for dtype in dtypes():
-        t0 = time.perf_counter()
-        pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0,
-                          bf16=dtype == "bf16", label="bench eval")
-        out[f"{dtype}_eval_steps_per_s"] = steps / (time.perf_counter() - t0)
-        out[f"{dtype}_eval_sim_fraction"] = out[f"{dtype}_eval_steps_per_s"] / sim
-    out["dtype_used"] = used_dtype()
-    # the headline: the dtype in use
-    out["eval_sim_fraction"] = out[f"{used_dtype()}_eval_sim_fraction"]
+    t0 = time.perf_counter()   # evaluation acts in fp32 on every machine
+    pretrain.evaluate(net, list(tasks), {t: 1000.0 for t in tasks}, episodes, 0, label="bench eval")
+    out["eval_steps_per_s"] = steps / (time.perf_counter() - t0)
+    out["eval_sim_fraction"] = out["eval_steps_per_s"] / sim
     return out
 
 

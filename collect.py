@@ -560,29 +560,30 @@ def aggregate_scores(per_task: dict) -> dict:
 # Collectors. Each returns the arrays of the dataset format and the settings meta.json records.
 
 def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | None = None) -> dict:
-    """Run `episodes` full episodes of `policy(obs, episode, success) -> action` (success: the flag
-    of the step before) and record every transition (s_t, a_t, r_t). Observations are stored raw
-    (unpadded), as the dataset format asks; Meta-World's success at the last step and at any step
-    come back beside them."""
+    """Run `episodes` full episodes of `policy(obs, episode, info) -> action` (info: the step
+    before's, {} after a reset) and record every transition (s_t, a_t, r_t). Observations are
+    stored raw (unpadded), as the dataset format asks. For Meta-World, beside them: the success
+    rate at the last step and at any step, and `outcomes`, per episode (success at the last step,
+    at any step, the object's distance to its goal at the last step in metres)."""
     env, spec = make_env(task, seed), task_spec(task)
     T = spec.max_steps
     obs_buf = np.zeros((episodes * T, spec.obs_dim), np.float32)
     act_buf = np.zeros((episodes * T, spec.act_dim), np.float32)
     rew_buf = np.zeros(episodes * T, np.float32)
-    ends, last, anywhere, n, index = [], [], [], 0, spec.index
+    ends, last, anywhere, dist, n, index = [], [], [], [], 0, spec.index
     for ep in range(episodes):
-        obs, _ = env.reset()
-        success, ever, done = False, False, False
+        obs, info = env.reset()
+        ever, done = False, False
         while not done:
-            a = np.clip(policy(obs, ep, success), -1.0, 1.0)
+            a = np.clip(policy(obs, ep, info), -1.0, 1.0)
             obs_buf[n], act_buf[n] = obs[index], a
             obs, rew_buf[n], term, trunc, info = env.step(a)
-            success = bool(info.get("success", False))
-            ever |= success
+            ever |= info.get("success", False)
             done, n = term or trunc, n + 1
         ends.append(n)
-        last.append(success)
+        last.append(info.get("success", False))
         anywhere.append(ever)
+        dist.append(info.get("obj_to_target", np.nan))
         if progress:
             progress.update(n)
     out = {"observations": obs_buf[:n], "actions": act_buf[:n], "rewards": rew_buf[:n],
@@ -590,12 +591,21 @@ def rollout(task: str, episodes: int, seed: int, policy, progress: Progress | No
     if spec.domain == "metaworld":
         out["success_rate"] = float(np.mean(last))        # the paper's metric: the last step
         out["success_rate_any"] = float(np.mean(anywhere))
+        out["outcomes"] = np.array([last, anywhere, dist], np.float64).T
     return out
+
+
+def outcome_stats(outcomes: np.ndarray) -> dict:
+    """rollout's per-episode outcomes -> success at the last step and at any step, and the median
+    episode's distance of the object to its goal at the last step."""
+    return {"episodes": len(outcomes), "success_rate": float(outcomes[:, 0].mean()),
+            "success_rate_any": float(outcomes[:, 1].mean()),
+            "obj_to_target_last": float(np.median(outcomes[:, 2]))}
 
 
 def collect_random(task: str, episodes: int, seed: int, progress=None) -> tuple[dict, dict]:
     rng, act_dim = np.random.default_rng(seed), task_spec(task).act_dim
-    data = rollout(task, episodes, seed, lambda obs, ep, success: rng.uniform(-1, 1, act_dim),
+    data = rollout(task, episodes, seed, lambda obs, ep, info: rng.uniform(-1, 1, act_dim),
                    progress)
     return data, {"collector": "random"}
 
@@ -611,42 +621,58 @@ def noise_schedule(episodes: int, start: float, end: float, frac: float) -> np.n
 
 
 class HoldingExpert:
-    """Meta-World's scripted expert, ending its episodes in the success region as a competent
-    demonstrator does. The scripted policies never stop: after succeeding they push on (door-open
-    drives on toward the handle, handle-press presses the handle past its target) and leave the
-    region before the last step, where the paper's metric reads success. Here, once the success flag
-    reads true, a PD control holds the hand where it was (gain HOLD_GAINS, damping by the hand's
-    velocity: the mocap that drives the hand runs ahead of it) with that step's gripper effort;
-    when success is lost the expert takes over again. A task in HOLD_BEYOND holds a few cm further
-    on, toward the goal. hold=False: the plain expert."""
+    """Meta-World's scripted expert, ending its episodes deep inside the success region, with a hold
+    that a policy can imitate from what it observes.
+
+    The scripted policies never stop: after succeeding they push on (door-open drives on toward the
+    handle, handle-press presses the handle past its target) and leave the region before the last
+    step, where the paper's metric reads success. Here the expert goes on past the first success
+    while it still brings the object nearer its goal at a creep (the task's `obj_to_target` falls by
+    more than SETTLE a step, yet is more than SETTLE_HORIZON such steps away; an object arriving
+    faster coasts in by itself), for at most SETTLE_STEPS steps, so that the hold starts well inside
+    the region, not at its edge. Then it damps the hand to rest, a = -HOLD_DAMPING * (hand - the
+    hand a frame before), with that step's gripper effort: a function of the observation alone
+    (which holds the previous frame), 0 once the hand is still. A task in HOLD_BEYOND also pulls toward a point a few cm on,
+    along its object's way to the goal. When success is lost the expert takes over again.
+    hold=False: the plain expert."""
 
     def __init__(self, name: str, hold: bool = True):
         import warnings
         from metaworld.policies import ENV_POLICY_MAP
         warnings.filterwarnings("ignore", message="Constant.*may be too high")   # their gains
-        self.expert, self.hold, self.at, self.grip = ENV_POLICY_MAP[name](), hold, None, 0.0
-        self.beyond = HOLD_BEYOND.get(name, 0.0)
+        self.expert, self.hold, self.beyond = ENV_POLICY_MAP[name](), hold, HOLD_BEYOND.get(name)
+        self.holding, self.settling, self.grip, self.at, self.dist = False, 0, 0.0, None, math.inf
 
-    def act(self, obs: np.ndarray, success: bool) -> np.ndarray:
-        if not (self.hold and success):
-            self.at = None
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        """obs: the unified state; info: the step before's (success, obj_to_target), {} at reset."""
+        dist = info.get("obj_to_target", math.inf)
+        fall, self.dist = self.dist - dist, dist
+        creeping = SETTLE < fall and SETTLE_HORIZON * fall < dist
+        if not (self.hold and info.get("success", False)):
+            self.holding, self.settling = False, 0
+            return self.expert.get_action(obs[:39].astype(np.float64))
+        if not self.holding and creeping and self.settling < SETTLE_STEPS:
+            self.settling += 1
             return self.expert.get_action(obs[:39].astype(np.float64))
         hand, before = obs[:3], obs[18:21]   # the observation holds the previous frame's too
-        if self.at is None:
-            self.at = hand.copy()
-            if self.beyond:   # stick-pull: on along the thermos (obs 11:14) to its goal, in xy
-                to_goal = (obs[36:39] - obs[11:14]) * [1, 1, 0]
-                self.at = hand + self.beyond * to_goal / max(np.linalg.norm(to_goal), 1e-6)
+        if not self.holding:
+            self.holding, self.at = True, hand.copy()
             self.grip = self.expert.get_action(obs[:39].astype(np.float64))[3]
-        kp, kd = HOLD_GAINS
-        return np.append(np.clip(kp * (self.at - hand) - kd * (hand - before), -1, 1), self.grip)
+            if self.beyond:
+                metres, obj = self.beyond
+                to_goal = (obs[36:39] - obs[obj]) * [1, 1, 0]   # in the table's plane
+                self.at = hand + metres * to_goal / max(np.linalg.norm(to_goal), 1e-6)
+        pull = HOLD_GAIN * (self.at - hand) if self.beyond else 0.0
+        return np.append(np.clip(pull - HOLD_DAMPING * (hand - before), -1, 1), self.grip)
 
 
-HOLD_GAINS = (25.0, 100.0)   # the experts' own position gain; damping: 1 action unit per cm/step
-# metres past the hand's place at first success where the hold sits, toward the goal. stick-pull's
-# stick hooks the thermos handle by a few mm when the flag first reads true, and a hold in place
-# lets it slip out (100 episodes, last step: 0.56 in place, 0.75 held 5 cm on)
-HOLD_BEYOND = {"stick-pull-v3": 0.05}
+SETTLE, SETTLE_HORIZON, SETTLE_STEPS = 1e-3, 8, 30   # metres a step; steps to the goal; steps
+HOLD_DAMPING = 100.0   # 1 action unit per cm/step: a mocap step undoes the hand's last step
+# Tasks whose hold pulls on: (metres past the hand toward the goal, the slice of the observation
+# holding the object that has to reach it). stick-pull's stick hooks the thermos (obs 11:14) by a
+# few mm, and a hold in place lets it slip out
+HOLD_BEYOND = {"stick-pull-v3": (0.05, slice(11, 14))}
+HOLD_GAIN = 25.0       # action units per metre of the pull: the scripted experts' own gain
 
 
 def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1.0,
@@ -661,13 +687,16 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
     expert, rng = HoldingExpert(spec.name, hold), np.random.default_rng(seed)
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
-    def policy(obs, ep, success):
-        a = expert.act(obs, success)   # every step: a random one may end or begin a hold
+    def policy(obs, ep, info):
+        a = expert.act(obs, info)   # every step: a random one may end or begin a hold
         return rng.uniform(-1, 1, spec.act_dim) if rng.random() < eps[ep] else a
 
     data = rollout(task, episodes, seed, policy, progress)
+    outcomes = data.pop("outcomes")
     return data, {"collector": "scripted", "hold": hold, "noise_start": noise_start,
-                  "noise_end": noise_end, "noise_frac": noise_frac}
+                  "noise_end": noise_end, "noise_frac": noise_frac,
+                  # the expert alone: what the held episodes show a policy
+                  "noise_free": outcome_stats(outcomes[eps == 0]) if (eps == 0).any() else None}
 
 
 def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0,
@@ -679,7 +708,7 @@ def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0
     expert, rng = Expert(task, root), np.random.default_rng(seed)
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
-    def policy(obs, ep, success):
+    def policy(obs, ep, info):
         if rng.random() < eps[ep]:
             return rng.uniform(-1, 1, spec.act_dim)
         return expert.act(obs[spec.index], rng)
@@ -939,7 +968,7 @@ def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every:
     os.replace(best_file, expert_path(task, root))
     expert = Expert(task, root)
     final = rollout(task, final_episodes, seed + 20_000,
-                    lambda obs, ep, success: expert.act(obs[spec.index]))
+                    lambda obs, ep, info: expert.act(obs[spec.index]))
     rets = episode_stats(final["rewards"], final["episode_ends"])
     info = {"task": task, "seed": seed, "steps": int(res["state"]["step"]),
             "best_eval_step": best["step"], "best_eval_return": best["return"],
@@ -1161,12 +1190,13 @@ def read_jsonl(path, upto: int | None = None) -> list[dict]:
 
 
 def last_evaluation(run) -> dict | None:
-    """A run folder's latest evaluation, {"step", "aggregate", "tasks"}, from its metrics.jsonl (the
-    one place an evaluation is stored); None before the first."""
+    """A run folder's latest evaluation, {"step", "aggregate", "tasks", "acting_dtype"}, from its
+    metrics.jsonl (the one place an evaluation is stored); None before the first."""
     evals = [r for r in read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
     if not evals:
         return None
-    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"]}
+    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"],
+            "acting_dtype": evals[-1].get("acting_dtype")}   # None: acted before fp32 was fixed
 
 
 def sequence_evaluations(run, tasks: list[str]) -> list[dict]:
@@ -1210,8 +1240,9 @@ def summary_table(out: Path, tasks: list[str]) -> str:
     """A Markdown table of the datasets' statistics (from meta.json), with the paper's random-policy
     return and the score normalized by the paper's constants for DMControl."""
     rows = ["| task | episodes | transitions | return mean | return max | success (last step) | "
-            "success (any step) | paper random return | paper data mean | normalized (paper "
-            "constants) |", "|---|---|---|---|---|---|---|---|---|---|"]
+            "success (any step) | noise-free episodes: last / any step, distance to goal at the end "
+            "| paper random return | paper data mean | normalized (paper constants) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         spec = task_spec(t)
         p = Path(out) / spec.domain / spec.name / "meta.json"
@@ -1219,12 +1250,16 @@ def summary_table(out: Path, tasks: list[str]) -> str:
             continue
         m = json.loads(p.read_text())
         sr, sa = (f"{m[k]:.2f}" if k in m else "-" for k in ("success_rate", "success_rate_any"))
-        rnd = mean = ns = "-"
+        rnd = mean = ns = held = "-"
+        if m.get("noise_free"):
+            h = m["noise_free"]
+            held = (f"{h['success_rate']:.2f} / {h['success_rate_any']:.2f}, "
+                    f"{100 * h['obj_to_target_last']:.1f} cm")
         if spec.domain == "dmcontrol":
             rnd, mean = (f"{x:.1f}" for x in DMC_RANDOM_AND_DATA_MEAN[t])
             ns = f"{normalized_score(t, m['return_mean']):.2f}"
         rows.append(f"| {t} | {m['episodes']} | {m['transitions']} | {m['return_mean']:.1f} | "
-                    f"{m['return_max']:.1f} | {sr} | {sa} | {rnd} | {mean} | {ns} |")
+                    f"{m['return_max']:.1f} | {sr} | {sa} | {held} | {rnd} | {mean} | {ns} |")
     return "\n".join(rows)
 
 
@@ -1343,6 +1378,7 @@ def collect_task(task: str, policy: str, episodes: int, args, out: Path,
     for key in ("success_rate", "success_rate_any"):   # Meta-World: last step, any step
         if key in data:
             info[key] = data.pop(key)
+    data.pop("outcomes", None)
     write_dataset(out, task, data, info)
     # the dataset is complete: SAC's resume state has served
     shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)

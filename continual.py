@@ -260,7 +260,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
                   f"acting {collect.top_keys(k['acting'])}", file=sys.stderr)
     if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
         ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
-                               cfg.seed + 20_000, s.device, s.bf16,
+                               cfg.seed + 20_000, s.device,
                                method=None if method == "l2m-oracle" else learner,
                                label="pre-training tasks, after")
         results["pretrain_after"] = ev["aggregate"]
@@ -296,7 +296,6 @@ class Setup(NamedTuple):
     pre_data: dict
     record: dict
     device: str
-    bf16: bool
     trainable: int
     total: int
     finished: dict | None  # results.json of the same finished run, else None
@@ -331,15 +330,15 @@ def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, pre
         torch.manual_seed(cfg.seed)   # the pool's keys and modulators: the same seed, the same run
         learner = prepare(method, net, cfg, tasks, identity)
         out.mkdir(parents=True, exist_ok=True)
-        # "bf16": what the run computes in (the flag asks; without AMX a CPU runs fp32); "lr": the
-        # learning rate it trains with (the method's default x --lr-scale, or --lr)
+        # "bf16": what the run trains in (the flag asks; without AMX a CPU runs fp32; it acts in
+        # fp32); "lr": the learning rate it trains with (the method's default x --lr-scale, or --lr)
         collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
                                                  "bf16": bf16, "lr": lr,
                                                  "model": dataclasses.asdict(net.cfg)})
         trainable, total = M.trainable_params(net)
         print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters "
               f"train, lr {lr:g} -> {out}", file=sys.stderr)
-    return Setup(datasets, net, learner, lr, identity, pre_tasks, pre_data, record, device, bf16,
+    return Setup(datasets, net, learner, lr, identity, pre_tasks, pre_data, record, device,
                  trainable, total, finished)
 
 
@@ -347,11 +346,11 @@ def pretrain_before(net, s: Setup, cfg: ContinualConfig, out: Path) -> dict:
     """The base model on its own pre-training tasks: the same for every method, so it is scored
     once per checkpoint and setting, beside the methods' folders."""
     key = dict(pretrained_sha256=s.record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
-               seed=cfg.seed, bf16=s.bf16)
+               seed=cfg.seed, acting_dtype="float32")
     path = out.parent / "pretrain_before.json"
     if not path.exists() or collect.read_json(path).get("key") != key:
         ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
-                               cfg.seed + 20_000, s.device, s.bf16,
+                               cfg.seed + 20_000, s.device,
                                label="pre-training tasks, before")
         collect.write_json(path, dict(ev, key=key))
     return collect.read_json(path)

@@ -69,7 +69,8 @@ class AdaptConfig:
                                        "small 0, paper 0.2)", low=0.0)
     history_drop: float | None = flag(None, "history dropout while adapting (default: the base's; "
                                             "small 0.5, paper 0)", low=0.0)
-    bf16: bool = flag(True, "bf16 autocast where the hardware has it natively")
+    bf16: bool = flag(True, "bf16 autocast in training where the hardware has it natively; "
+                            "evaluation acts in fp32")
     seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
                      low=0)
 

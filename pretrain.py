@@ -89,8 +89,8 @@ class TrainConfig:
     beta1: float = flag(0.9, "AdamW beta1", low=0.0)
     beta2: float = flag(0.999, "AdamW beta2", low=0.0)
     grad_clip: float = flag(0.25, "clip the global gradient norm to this", low=0.0)
-    bf16: bool = flag(True, "bf16 autocast where the hardware has it (CUDA with bf16; CPUs with "
-                            "AMX or AVX512-BF16)")
+    bf16: bool = flag(True, "bf16 autocast in training where the hardware has it (CUDA with bf16; "
+                            "CPUs with AMX or AVX512-BF16); evaluation acts in fp32")
     compile: bool = flag(False, "torch.compile the forward and loss (bench.py --only train "
                                 "measures it: on a CPU it does not pay); methods' hooks always "
                                 "run eager")
@@ -214,7 +214,7 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
 
 @torch.no_grad()
 def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: int = 0,
-             device="cpu", bf16: bool = False, method=None, label: str = "eval") -> dict:
+             device="cpu", method=None, label: str = "eval") -> dict:
     """Roll out `episodes` episodes of every task, all environments stepped together
     (collect.VecEnv), and return per-task scores and their aggregates.
 
@@ -223,7 +223,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     target / reward scale and falls by each scaled reward (section 2.3). The context is the last
     min(t + 1, context) timesteps: all environments are in lockstep, so they share one length and
     need no padding. Only environments still running are fed (Meta-World ends after 200 steps,
-    DMControl after 1000).
+    DMControl after 1000). Acting is in fp32 whatever the training ran in: bf16 kernels differ
+    between CPUs, and a flipped action bin changes an episode (the result records `acting_dtype`).
     method: a fine-tuning method of model.py, called `kwargs, aux = method(model, inputs, task)`
     with each environment's task index into `tasks` (L2M-oracle routes by it); its kwargs go to
     `model.act`.
@@ -249,6 +250,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     # a pool (L2P, L2M): how often each task's environments select each key while acting
     n_keys = len(method.counts) if hasattr(method, "counts") else 0
     key_counts = torch.zeros(len(tasks) * n_keys, device=device)
+    # how often a step's action (its task's dims) repeats the step before's exactly
+    repeats, pad, actions = np.zeros(n), ~act_mask.cpu().numpy(), np.zeros((n, A), np.float32)
     obs, t = vec.reset(), 0
     progress = collect.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
     while not vec.done.all():
@@ -266,10 +269,11 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
         if n_keys and "idx" in aux:   # idx (live, top_k)
             flat = task_live[:, None] * n_keys + aux["idx"]
             key_counts += torch.bincount(flat.flatten(), minlength=len(key_counts))
-        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
-            a = model.act(**inputs, **kw)
+        a = model.act(**inputs, **kw).float().cpu().numpy()
+        if t > 0:
+            repeats[live] += ((a == actions[live]) | pad[live]).all(1)
         actions = np.zeros((n, A), np.float32)
-        actions[live] = a.float().cpu().numpy()
+        actions[live] = a
         obs, reward, _ = vec.step(actions)
         hist["actions"][:, -1], hist["rewards"][:, -1] = actions, reward / scale
         rtg_now -= reward / scale
@@ -281,9 +285,12 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     returns, success = (vec.returns.reshape(len(tasks), episodes),
                         vec.success.reshape(len(tasks), episodes))
     success_any = vec.success_any.reshape(len(tasks), episodes)
+    repeats_of = repeats.reshape(len(tasks), episodes)
+    lengths = vec.lengths.reshape(len(tasks), episodes)
     for i, task in enumerate(tasks):
         r = {"return": float(returns[i].mean()), "return_std": float(returns[i].std()),
-             "episodes": episodes, "target_return": target(task)}
+             "episodes": episodes, "target_return": target(task),
+             "action_repeat": float(repeats_of[i].sum() / (lengths[i] - 1).clip(1).sum())}
         if collect.domain_of(task) == "metaworld":
             r["success_rate"] = float(success[i].mean())  # the flag at the last step (the authors')
             r["success_rate_any"] = float(success_any[i].mean())
@@ -296,7 +303,8 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
         if n_keys:   # the keys this task selected while acting, by share
             r["keys"] = collect.key_shares(key_counts.view(len(tasks), n_keys)[i].cpu().numpy())
         per_task[task] = r
-    return {"aggregate": collect.aggregate_scores(per_task), "tasks": per_task}
+    return {"aggregate": collect.aggregate_scores(per_task), "tasks": per_task,
+            "acting_dtype": "float32"}
 
 
 def summary(ev: dict) -> str:
@@ -514,9 +522,10 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
         if rank != 0 or cfg.eval_episodes == 0:
             return None
         ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes,
-                      cfg.seed + EVAL_SEED_OFFSET, device, bf16, method, label=f"eval @ {step}")
+                      cfg.seed + EVAL_SEED_OFFSET, device, method, label=f"eval @ {step}")
         ev["step"] = step
-        log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"]})
+        log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"],
+             "acting_dtype": ev["acting_dtype"]})
         print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
         return ev
 

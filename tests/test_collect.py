@@ -432,7 +432,7 @@ def test_shipped_files_match_the_readme():
         assert collect.sha256(root / name) == digest, name
 
 
-@pytest.mark.parametrize("task", ["faucet-close-v3", "handle-press-side-v3"])
+@pytest.mark.parametrize("task", ["faucet-close-v3", "peg-unplug-side-v3"])
 def test_holding_expert_ends_in_success(task):
     """Meta-World's plain scripted experts push on past success (0 of 3 episodes succeed at the last
     step on these CW10 tasks); holding the success region, every episode ends in it."""
@@ -442,15 +442,36 @@ def test_holding_expert_ends_in_success(task):
     assert held["success_rate"] == 1.0 and info["hold"] is True
 
 
-def test_stick_pull_holds_beyond_first_success_toward_the_goal():
-    """stick-pull's hold sits HOLD_BEYOND (5 cm) past the hand, on the thermos's way to its goal in
-    the plane; every other task holds where the hand is."""
+@pytest.mark.parametrize("task,radius", [("push-v3", 0.05), ("push-wall-v3", 0.07)])
+def test_the_hold_ends_well_inside_the_success_region(task, radius):
+    """The expert goes on past the first success while the puck still nears its goal, so every
+    noise-free episode ends at least 1 cm inside the success radius (Meta-World's: push 5 cm,
+    push-wall 7 cm), the median one 2.5 cm; holding at the first success left it at the edge
+    (median within 1 mm of the radius). The hold's actions are the observed hand velocity, damped:
+    a function of the observation alone."""
+    expert = collect.HoldingExpert(task)
+    data = collect.rollout(task, 5, 5, lambda obs, ep, info: expert.act(obs, info))
+    last, ever, dist = data["outcomes"].T
+    assert last.all() and (dist <= radius - 0.01).all() and np.median(dist) <= radius - 0.025
     obs = np.zeros(collect.STATE_DIM, np.float32)
-    obs[:3], obs[18:21] = [0.1, 0.6, 0.2], [0.1, 0.6, 0.2]     # hand now and a frame before
-    obs[11:14], obs[36:39] = [0.0, 0.7, 0.1], [0.3, 0.3, 0.4]  # thermos and its goal
-    for name, beyond in (("stick-pull-v3", 0.05), ("push-v3", 0.0)):
+    obs[:3], obs[18:21] = [0.1, 0.6, 0.2], [0.1, 0.59, 0.2]   # the hand moved 1 cm along y
+    expert.holding = True
+    np.testing.assert_allclose(expert.act(obs, {"success": True})[:3], [0, -1, 0], atol=1e-5)
+
+
+def test_the_hold_pulls_along_the_tasks_own_object():
+    """A HOLD_BEYOND task pulls toward a point past the hand along its own object's way to the goal
+    (stick-pull: the thermos, whose distance to the goal its success reads, not the stick); every
+    other task pulls nowhere."""
+    env = collect.make_env("stick-pull-v3", 0)
+    obs, _ = env.reset()
+    metres, obj = collect.HOLD_BEYOND["stick-pull-v3"]
+    np.testing.assert_allclose(obs[obj], env.env._get_site_pos("insertion"), atol=1e-6)
+    obs[:3] = obs[18:21] = [0.1, 0.6, 0.2]                      # the hand at rest
+    obs[obj], obs[36:39] = [0.0, 0.7, 0.1], [0.3, 0.3, 0.4]     # the thermos and its goal
+    for name, beyond in (("stick-pull-v3", metres), ("push-v3", 0.0)):
         expert = collect.HoldingExpert(name)
-        expert.act(obs, success=True)
+        expert.act(obs, {"success": True})
         np.testing.assert_allclose(expert.at, obs[:3] + beyond * np.array([0.6, -0.8, 0.0]),
                                    atol=1e-6)
 
@@ -465,8 +486,8 @@ def test_meta_and_check_give_success_at_the_last_and_at_any_step(tmp_path, capsy
     capsys.readouterr()
     collect.main(["--check", "--out", str(out)])
     table = capsys.readouterr().out
-    assert "success (last step) | success (any step)" in table
-    assert "| faucet-close-v3 | 2 | 400 |" in table and "| 0.00 | 1.00 |" in table
+    assert "success (last step) | success (any step) | noise-free episodes" in table
+    assert "| faucet-close-v3 | 2 | 400 |" in table and "| 0.00 | 1.00 | 0.00 / 1.00, " in table
 
 
 def test_an_expert_ships_only_once_fresh_episodes_confirm_its_evaluation(tmp_path, monkeypatch):

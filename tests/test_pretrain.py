@@ -181,6 +181,12 @@ def test_tiny_preset_end_to_end(data, tmp_path):
     model = pretrain.load_pretrained(tmp_path / "ckpt.pt")  # what the fine-tuning stage starts from
     assert model.cfg.n_embd == 64
     assert "final: " in r.stdout
+    # the reported evaluation acted in fp32 (whatever the training ran in on this CPU), so the
+    # checkpoint evaluated again scores exactly what was reported
+    assert ev["acting_dtype"] == "float32"
+    datasets = pretrain.load_datasets(list(ev["tasks"]), str(data))
+    again = pretrain.evaluate(model, list(ev["tasks"]), datasets, 1, pretrain.EVAL_SEED_OFFSET)
+    assert again["acting_dtype"] == "float32" and again["tasks"] == ev["tasks"]
 
 
 def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
