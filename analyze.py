@@ -248,9 +248,12 @@ class TaskRun:
     seed: int
     task: str
     score: float    # success rate or normalized score, NaN where undefined
+    score_any: float  # Meta-World: success at any step of the episode (NaN: DMControl)
     ret: float      # mean return
     fraction: float | None  # trainable fraction of the parameters
     curve: list     # (update, score) of each evaluation in metrics.jsonl
+    episodes: int   # the evaluation's episodes
+    acting: str     # the dtype it acted in ('-': not recorded, acted before fp32 was fixed)
     path: str       # relative to --runs
 
     @property
@@ -278,6 +281,7 @@ class SequenceRun:
     fraction: float | None
     before: dict | None  # the pre-training tasks' aggregates before and after (--eval-pretrain)
     after: dict | None
+    episodes: int   # the evaluations' episodes per task
     path: str
 
 
@@ -361,12 +365,17 @@ def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
 
 
 def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[TaskRun]:
-    metrics = collect.read_jsonl(run / "metrics.jsonl")
+    metrics, ev = collect.read_jsonl(run / "metrics.jsonl"), collect.last_evaluation(run)
     return [TaskRun(**label_of(cfg, usual, [t]), suite=suite_of(t), task=t,
                     score=or_nan(collect.task_score(t, r)),
+                    score_any=or_nan(r.get("success_rate_any")),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
-                    curve=curve(metrics, t), path=name)
-            for t, r in collect.last_evaluation(run)["tasks"].items()]
+                    curve=curve(metrics, t), episodes=r["episodes"],
+                    acting=DTYPE_NAME.get(ev["acting_dtype"], "-"), path=name)
+            for t, r in ev["tasks"].items()]
+
+
+DTYPE_NAME = {"float32": "fp32", "bfloat16": "bf16"}
 
 
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
@@ -387,7 +396,8 @@ def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> l
                         ret=res.get("mean_return"), ret_forgetting=ret_forgetting,
                         fraction=res.get("trainable_fraction"),
                         before=retention(run.parent / "pretrain_before.json"),
-                        after=retention(run / "pretrain_after.json"), path=name)]
+                        after=retention(run / "pretrain_after.json"),
+                        episodes=evals[-1]["tasks"][tasks[0]]["episodes"], path=name)]
 
 
 def key_columns(keys: dict) -> dict:
@@ -560,6 +570,12 @@ def seeds_text(by_task: dict) -> str:
     return str(n[0]) if len(n) == 1 else f"{n[0]}-{n[-1]}"
 
 
+def episodes_text(runs: list) -> str:
+    """The evaluation episodes behind each task's score of one seed: '10', or '10-40' if mixed."""
+    n = sorted({r.episodes for r in runs})
+    return str(n[0]) if len(n) == 1 else f"{n[0]}-{n[-1]}"
+
+
 # --------------------------------------------------------------------------------------------------
 # Figures
 
@@ -682,7 +698,9 @@ def report_single(recs: list, out: Path, resamples: int, written: list, notes: l
         return
     groups = [g for g in summarize(recs, resamples, PAPER_SINGLE) if g.score is not None]
     rows = [{"suite": g.suite, "method": g.label, "tasks": len(g.scores),
-             "seeds": seeds_text(g.scores), "score IQM [95% CI]": g.score, "score mean": g.mean,
+             "seeds": seeds_text(g.scores), "episodes a task": episodes_text(g.runs),
+             "score IQM [95% CI]": g.score, "score mean": g.mean,
+             "any step mean": mean_or_nan(r.score_any for r in g.runs),
              "paper mean": g.paper.get("score"), "mean reward": g.reward,
              "paper mean reward": g.paper.get("reward"), "trainable fraction": g.fraction,
              "paper fraction": PAPER_FRACTION.get(g.method) if g.default else None}
@@ -691,10 +709,13 @@ def report_single(recs: list, out: Path, resamples: int, written: list, notes: l
                 "CW10/MT, normalized score on DMC. " + ci_note(resamples), written)
     ordered = sorted(recs, key=lambda r: (r.suite, paper_order(r.label), r.task, r.seed))
     task_rows = [{"suite": r.suite, "method": r.label, "task": r.task, "seed": r.seed,
-                  "score": r.score, "return": r.ret, "trainable fraction": r.fraction,
+                  "score": r.score, "any step": r.score_any, "return": r.ret,
+                  "episodes": r.episodes, "acting": r.acting, "trainable fraction": r.fraction,
                   "run": r.path} for r in ordered]
     write_table(out, "single_task_per_task", task_rows,
-                "Single-task fine-tuning, per task and seed.", written)
+                "Single-task fine-tuning, per task and seed: the score (Meta-World: success at "
+                "the last step) and beside it success at any step, of the last evaluation's "
+                "episodes, acted in `acting`.", written)
     for suite in PAPER_SUITES:  # what the paper's comparison still lacks, one line per suite
         tasks = {m: {r.task for r in recs if r.suite == suite and r.method == m and not r.changed}
                  for m in PAPER_SINGLE[suite]}
@@ -766,7 +787,8 @@ def report_continual(recs: list, out: Path, resamples: int, written: list, notes
     rows, task_rows = [], []
     for g in groups:
         row = {"suite": g.suite, "method": g.label, "tasks": len(g.scores),
-               "seeds": seeds_text(g.scores), "final score IQM [95% CI]": g.score,
+               "seeds": seeds_text(g.scores), "episodes a task": episodes_text(g.runs),
+               "final score IQM [95% CI]": g.score,
                "final score mean": g.mean, "paper mean": g.paper.get("score"),
                "learned mean": mean_or_nan([x for r in g.runs for x in r.learned.values()]),
                "mean reward": g.reward, "paper mean reward": g.paper.get("reward"),

@@ -90,7 +90,7 @@ def result(task, score, ret=500.0):
     by the paper's constants: analyze recomputes the score from it)."""
     if collect.domain_of(task) == "metaworld":
         return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0,
-                "success_rate": score}
+                "success_rate": score, "success_rate_any": 1.0}
     random, data_mean = collect.DMC_RANDOM_AND_DATA_MEAN[task]
     ret = random + score * (data_mean - random)
     return {"return": ret, "return_std": 1.0, "episodes": 3, "target_return": 1000.0,
@@ -295,7 +295,12 @@ def test_table_numbers_by_hand(tmp_path):
     assert float(lora["score mean"]) == pytest.approx(0.5125)
     assert lora["paper mean"] == "0.75" and lora["seeds"] == "4"
     assert float(lora["score IQM [95% CI] low"]) <= 0.5 <= float(lora["score IQM [95% CI] high"])
-    assert "| cw10 | lora | 2 | 4 | 0.50 [" in (tmp_path / "out" / "single_task.md").read_text()
+    # 3 episodes a task and seed; success at any step (1 in every run here) beside the last step's
+    assert "| cw10 | lora | 2 | 4 | 3 | 0.50 [" in (tmp_path / "out" / "single_task.md").read_text()
+    assert float(lora["any step mean"]) == 1.0 and lora["episodes a task"] == "3"
+    per_task = tables["single_task_per_task"][0]
+    assert float(per_task["any step"]) == 1.0 and per_task["episodes"] == "3"
+    assert per_task["acting"] == "-"   # these evaluations record no acting dtype
     (l2m,) = tables["continual"]
     assert float(l2m["final score IQM [95% CI]"]) == pytest.approx(0.3)
     assert float(l2m["final score mean"]) == pytest.approx(0.36)

@@ -9,6 +9,7 @@ A: the hold before (PD to the hand's place at the first success): collect.py at 
 B: collect.HoldingExpert's settle (the expert goes on while the object creeps nearer its goal),
    then that PD (gain 25, damping 100) to the hand's place at the hold's start.
 C: collect.HoldingExpert as it is (settle, then damping alone): `python collect.py --tasks T`.
+D: C plus a weak pull back to the hand's place at the hold's start (gain 5).
 """
 import sys
 from pathlib import Path
@@ -32,8 +33,19 @@ class SettleThenPD(collect.HoldingExpert):
                          self.grip)
 
 
+class Anchored(collect.HoldingExpert):
+    def act(self, obs, info):
+        was = self.holding
+        a = super().act(obs, info)
+        if self.holding and not self.beyond:
+            if not was:
+                self.anchor = obs[:3].copy()
+            a[:3] = np.clip(a[:3] + 5.0 * (self.anchor - obs[:3]), -1, 1)
+        return a
+
+
 if __name__ == "__main__":
     variant, task, out = sys.argv[1:4]
-    assert variant == "B", "A: collect.py at 73c771d; C: collect.py as it is"
-    collect.HoldingExpert = SettleThenPD
+    assert variant in "BD", "A: collect.py at 73c771d; C: collect.py as it is"
+    collect.HoldingExpert = SettleThenPD if variant == "B" else Anchored
     collect.main(["--tasks", task, "--out", out])
