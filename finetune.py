@@ -60,7 +60,8 @@ class AdaptConfig:
                                 "small preset's few updates need a larger step)", low=0.0)
     lr_schedule: str = flag("constant", "'constant': the authors' (no warm-up, no decay); "
                                         "'cosine': decays to 0 over each task's updates (not in "
-                                        "the paper: a short run ends on a settled iterate)")
+                                        "the paper: a short run ends on a settled iterate; "
+                                        "finetune.py's small preset)")
     eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end of each "
                                    "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)
@@ -93,8 +94,11 @@ class FinetuneConfig(AdaptConfig):
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
-    # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256): 10x its learning rates
-    "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0),
+    # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256): 10x its learning rates,
+    # decayed to 0 over the run so that it ends on a settled iterate (CW10 FT at 3 seeds: 0.62 at a
+    # constant rate, 0.80 decayed; results/README.md, "The imitable hold")
+    "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0,
+                  lr_schedule="cosine"),
     "paper": dict(),
 }
 MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params

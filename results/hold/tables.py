@@ -64,11 +64,17 @@ def main():
     args = p.parse_args()
     probe = HERE / "probe"
     arms = [("A", "A"), ("B", "B"), ("C before the horizon rule", "C0"), ("C", "C")]
+    d_arm = [f"D{s}" for s in ("", "-s1", "-s2")]
     tasks = ["push-v3", "push-wall-v3", "peg-unplug-side-v3"]
     table("The hold probe: single-task FT, seed 0, 40 episodes, fp32 training and acting",
           [[name] + [cell(runs_of(probe, [f], t)) for t in tasks] for name, f in arms],
           ["hold"] + tasks)
     runs = HERE / "runs"
+    four = tasks + ["handle-press-side-v3"]
+    c_arm = ["finetune", "finetune-s1", "finetune-s2"]
+    table("C against D: single-task FT, 3 seeds, 10 episodes a task and seed",
+          [["C (the CW10 runs below)"] + [cell(runs_of(runs, c_arm, t)) for t in four],
+           ["D"] + [cell(runs_of(probe, d_arm, t)) for t in four]], ["hold"] + four)
     seeds = {"finetune": ["finetune", "finetune-s1", "finetune-s2"],
              "cosine": ["cosine", "cosine-s1", "cosine-s2"]}
     old = HERE.parent / "small" / "runs"
@@ -76,11 +82,10 @@ def main():
     for t in CW10 + ["mean"]:
         ts = CW10 if t == "mean" else [t]
         rows.append([t] + [cell([r for x in ts for r in runs_of(root, fs, x)]) for root, fs in (
-            (old, seeds["finetune"]), (runs, seeds["finetune"]), (runs, seeds["cosine"]),
-            (runs, ["cosine-task-stats"]))])
+            (old, seeds["finetune"]), (runs, seeds["finetune"]), (runs, seeds["cosine"]))])
     table("Single-task FT on CW10, 10 episodes a task and seed", rows,
-          ["task", "data before (3 seeds)", "new hold (3 seeds)", "new hold, --lr-schedule cosine "
-           "(3 seeds)", "new hold, cosine, --state-stats task (seed 0)"])
+          ["task", "data before (3 seeds)", "imitable hold (3 seeds)", "imitable hold, "
+           "--lr-schedule cosine (3 seeds)"])
     six = ["push-v3", "push-wall-v3", "peg-unplug-side-v3", "push-back-v3", "shelf-place-v3",
            "hammer-v3"]
     rows = []
