@@ -719,9 +719,8 @@ def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0
 
 
 # Episodes a task for the scripted and expert collectors: 100K transitions, 1/20 of the paper's
-# Meta-World data and 1/10 of its DMControl data (appendix 'Dataset'). Fewer do not suffice at the
-# small preset: single-task FT from the shipped base on 20K transitions, 2000 updates, scored
-# hammer 0.4 and finger-spin 0.07; on 100K, 1.0 and 0.97 (it fits 20K, then fails in closed loop)
+# Meta-World data and 1/10 of its DMControl data (appendix 'Dataset'). On fewer a small model fits
+# the data and then fails in closed loop (results/README.md, "The data")
 EPISODES = {"metaworld": 500, "dmcontrol": 100}
 
 

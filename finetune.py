@@ -95,8 +95,7 @@ class FinetuneConfig(AdaptConfig):
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
     # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256): 10x its learning rates,
-    # decayed to 0 over the run so that it ends on a settled iterate (CW10 FT at 3 seeds: 0.62 at a
-    # constant rate, 0.80 decayed; results/README.md, "The imitable hold")
+    # decayed to 0 so that a short run ends on a settled iterate (results/README, "The imitable hold")
     "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0,
                   lr_schedule="cosine"),
     "paper": dict(),
