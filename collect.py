@@ -1377,7 +1377,6 @@ def collect_task(task: str, policy: str, episodes: int, args, out: Path,
     for key in ("success_rate", "success_rate_any"):   # Meta-World: last step, any step
         if key in data:
             info[key] = data.pop(key)
-    data.pop("outcomes", None)
     write_dataset(out, task, data, info)
     # the dataset is complete: SAC's resume state has served
     shutil.rmtree(out / spec.domain / f".{spec.name}.partial", ignore_errors=True)
