@@ -1,4 +1,4 @@
-"""The hold probe of results/README.md ("The hold"): fine-tuning data for one task under an earlier
+"""The probe of results/README.md ("The imitable hold"): fine-tuning data for one task under an earlier
 hold design, for single-task FT to be trained on it and scored in closed loop.
 
     python results/hold/probe_holds.py B push-v3 /tmp/data/B

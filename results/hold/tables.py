@@ -1,4 +1,4 @@
-"""The hold study's tables (results/README.md, "The hold"), from the committed runs:
+"""The hold study's tables (results/README.md, "The imitable hold"), from the committed runs:
 
     python results/hold/tables.py [--data data/small]   # --data: the data's action-repeat share
 

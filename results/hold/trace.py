@@ -1,4 +1,4 @@
-"""Where a fine-tuned policy leaves the data's path (results/README.md, "The hold").
+"""Where a fine-tuned policy leaves the data's path (results/README.md, "The imitable hold").
 
     python results/hold/trace.py results/hold/runs/finetune/ft/stick-pull-v3 [--episodes 20]
 
