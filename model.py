@@ -13,6 +13,7 @@ the prompt / prefix / mod arguments of `MDDT.forward` and `MDDT.act`; the MDDT i
 changed.
 """
 import math
+import re
 from dataclasses import dataclass
 
 import torch
@@ -81,10 +82,19 @@ SIZES = {
 }
 
 
+def size_of(size: str) -> dict:
+    """SIZES[size], or 'LxW' (e.g. 4x256): L layers W wide, heads of 32 dims (the small ones')."""
+    if size in SIZES:
+        return SIZES[size]
+    m = re.fullmatch(r"(\d+)x(\d+)", size)
+    if not m or int(m[1]) < 1 or int(m[2]) < 32 or int(m[2]) % 32:
+        raise ValueError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)} or "
+                         "LxW (layers x width, the width a multiple of 32), e.g. 4x256")
+    return dict(n_layer=int(m[1]), n_head=int(m[2]) // 32, n_embd=int(m[2]))
+
+
 def config_for(size, **overrides):
-    if size not in SIZES:
-        raise ValueError(f"unknown model size {size!r}; choose one of {', '.join(SIZES)}")
-    return Config(**{**SIZES[size], **overrides})
+    return Config(**{**size_of(size), **overrides})
 
 
 class ModulatedLinear(nn.Linear):

@@ -56,7 +56,8 @@ class PretrainConfig:
                              "where missing tasks are collected first)")
     out: str | None = flag(None, "run folder: config.json, metrics.jsonl, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
-    model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}; the paper uses 40M")
+    model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}, or LxW (layers x width, e.g. "
+                                  "4x256); the paper uses 40M")
     action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action "
                                   "token (the single-domain DT of the appendix)")
     dropout: float = flag(0.2, "dropout in the trunk and on the embeddings", low=0.0)
@@ -713,6 +714,15 @@ def add_preset_flag(parser, presets: dict, what: str) -> None:
                              "(default %(default)s)")
 
 
+def model_size(text: str) -> str:
+    """--model-size's type: a named size or LxW (argparse prints the ValueError's message)."""
+    try:
+        M.size_of(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
     """dataclass defaults < --preset < flags.
     Every PretrainConfig and TrainConfig field is a --flag."""
@@ -722,7 +732,7 @@ def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Names
                                 "paper's settings (the dataclass defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     add_config_flags(p, PretrainConfig, PRESETS,
-                     choices={"model_size": list(M.SIZES), "action_head": ["ce", "mse"]})
+                     types={"model_size": model_size}, choices={"action_head": ["ce", "mse"]})
     add_config_flags(p, TrainConfig, PRESETS)
     args = p.parse_args(argv)
     preset = PRESETS[args.preset]

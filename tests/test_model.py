@@ -202,5 +202,11 @@ def test_paper_sizes(size, paper):
 def test_unknown_size_lists_valid_names():
     with pytest.raises(ValueError, match="tiny"):
         config_for("huge")
+    for bad in ("4x100", "0x128", "4x"):   # LxW: widths in 32-dim heads, at least one layer
+        with pytest.raises(ValueError, match="LxW"):
+            config_for(bad)
+    wide = config_for("4x256")
+    assert (wide.n_layer, wide.n_head, wide.n_embd) == (4, 8, 256)
+    assert config_for("2x128") == config_for("small")
     assert set(SIZES) >= {"tiny", "small", "40M", "58M", "102M", "200M"}
     assert n_params(Config()) == n_params(MDDT(Config()))
