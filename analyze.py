@@ -45,7 +45,11 @@ import numpy as np
 import torch
 
 import collect
+import continual
+import finetune
 import model as M
+import plumbing
+import pretrain
 
 # --------------------------------------------------------------------------------------------------
 # The paper's numbers. Its appendix tables 'Aggregate scores for all single-task fine-tuning
@@ -317,7 +321,7 @@ class Group:
 def curve(metrics: list, task: str) -> list:
     """(update, score) of every evaluation of `task` in metrics.jsonl."""
     evals = [r for r in metrics if task in r.get("tasks", {})]
-    return [(r["step"], or_nan(collect.task_score(task, r["tasks"][task]))) for r in evals]
+    return [(r["step"], or_nan(pretrain.task_score(task, r["tasks"][task]))) for r in evals]
 
 
 def suite_of(task: str) -> str:
@@ -340,7 +344,7 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
     """A run's label on `tasks`, its changed ablation fields and its value of every ABLATIONS field.
     usual: the base most runs of its stage started from ("pretrained") and each task's dataset
     most runs of either stage trained on ("data"); a run on another is labelled so."""
-    settings = {k: {**collect.SETTINGS_ADDED, **cfg["settings"]}.get(k) for k in ABLATIONS}
+    settings = {k: {**finetune.SETTINGS_ADDED, **cfg["settings"]}.get(k) for k in ABLATIONS}
     settings["pretrained"] = base_label(cfg["pretrained"])
     changed = [k for k in ABLATIONS if k in cfg["changed"]]
     sha = cfg["pretrained"]["sha256"]
@@ -357,17 +361,17 @@ def label_of(cfg: dict, usual: dict, tasks: list) -> dict:
 
 
 def read_pretrain(run: Path, cfg: dict, name: str) -> PretrainRun:
-    ev = collect.last_evaluation(run) or {}
+    ev = pretrain.last_evaluation(run) or {}
     settings = {**cfg["train"], **cfg.get("run", {})}  # the loop's settings and the run's (model)
     return PretrainRun(name=name, model_size=settings["model_size"], seed=settings["seed"],
                        step=ev.get("step"), tasks=ev.get("tasks", {}),
-                       metrics=collect.read_jsonl(run / "metrics.jsonl"))
+                       metrics=plumbing.read_jsonl(run / "metrics.jsonl"))
 
 
 def read_finetune(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[TaskRun]:
-    metrics, ev = collect.read_jsonl(run / "metrics.jsonl"), collect.last_evaluation(run)
+    metrics, ev = plumbing.read_jsonl(run / "metrics.jsonl"), pretrain.last_evaluation(run)
     return [TaskRun(**label_of(cfg, usual, [t]), suite=suite_of(t), task=t,
-                    score=or_nan(collect.task_score(t, r)),
+                    score=or_nan(pretrain.task_score(t, r)),
                     score_any=or_nan(r.get("success_rate_any")),
                     ret=r["return"], fraction=res.get("trainable_fraction"),
                     curve=curve(metrics, t), episodes=r["episodes"],
@@ -381,8 +385,8 @@ DTYPE_NAME = {"float32": "fp32", "bfloat16": "bf16"}
 def read_continual(run: Path, cfg: dict, res: dict, usual: dict, name: str) -> list[SequenceRun]:
     tasks = res["tasks"]
     labels = label_of(cfg, usual, tasks)
-    evals = collect.sequence_evaluations(run, tasks)
-    matrix, returns = collect.performance_matrix(evals, tasks)   # and in returns: what 0s hide
+    evals = continual.sequence_evaluations(run, tasks)
+    matrix, returns = continual.performance_matrix(evals, tasks)   # and in returns: what 0s hide
     ret_forgetting = float((np.diag(returns) - returns[-1]).mean())  # Wolczyk et al. 2021
     # a pool's keys per task, and those it acted with right after its training (its evaluation's)
     pool = res.get("keys", {})
@@ -405,13 +409,12 @@ def key_columns(keys: dict) -> dict:
     trained = keys.get("trained") or {}   # none for L2M-oracle, which routes by the task's name
 
     def own(acting):   # the share of acting steps on keys the task trained
-        if not (acting and trained):
-            return float("nan")
-        return sum(v for k, v in acting.items() if k in trained)
+        share = continual.own_keys(trained, acting)
+        return float("nan") if share is None else share
 
-    return {"keys training": collect.top_keys(trained),
-            "keys acting, learned": collect.top_keys(keys.get("learned")),
-            "keys acting, end": collect.top_keys(keys.get("acting")),
+    return {"keys training": pretrain.top_keys(trained),
+            "keys acting, learned": pretrain.top_keys(keys.get("learned")),
+            "keys acting, end": pretrain.top_keys(keys.get("acting")),
             "on its keys, learned": own(keys.get("learned")),
             "on its keys, end": own(keys.get("acting"))}
 
@@ -419,7 +422,7 @@ def key_columns(keys: dict) -> dict:
 def retention(path: Path) -> dict | None:
     """The pre-training tasks' aggregates of --eval-pretrain, recomputed from the per-task results
     (DMControl by the paper's constants)."""
-    return collect.aggregate_scores(collect.read_json(path)["tasks"]) if path.exists() else None
+    return pretrain.aggregate_scores(plumbing.read_json(path)["tasks"]) if path.exists() else None
 
 
 @contextmanager
@@ -428,8 +431,8 @@ def missing_fields_named(run: Path):
     try:
         yield
     except KeyError as e:
-        raise collect.UserError(f"{run}: its JSON has no {e}; written by another version of the "
-                                "stages? run it again") from None
+        raise plumbing.UserError(f"{run}: its JSON has no {e}; written by another version of the "
+                                 "stages? run it again") from None
 
 
 def find_runs(root: Path, notes: list) -> dict:
@@ -437,7 +440,7 @@ def find_runs(root: Path, notes: list) -> dict:
     [TaskRun], 'continual': [SequenceRun]}. Unfinished, unknown and repeated runs become notes."""
     found = defaultdict(list)
     for path in sorted(root.rglob("config.json")):
-        cfg = collect.read_json(path)
+        cfg = plumbing.read_json(path)
         stage = cfg.get("stage") if isinstance(cfg, dict) else None
         if stage in ("pretrain", "finetune", "continual"):
             found[stage].append((path.parent, cfg, path.parent.relative_to(root).as_posix()))
@@ -460,7 +463,7 @@ def find_runs(root: Path, notes: list) -> dict:
         for run, cfg, name in found[stage]:
             with missing_fields_named(run):
                 if (run / "results.json").exists():
-                    res = collect.read_json(run / "results.json")
+                    res = plumbing.read_json(run / "results.json")
                     runs[kind] += read(run, cfg, res, usual, name)
                 elif stage == "finetune":
                     tasks = ", ".join(cfg["tasks"])
@@ -645,7 +648,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row = {"run": run.name, "model": run.model_size, "seed": run.seed}
         for domain, key, suite in (("metaworld", "metaworld_success_rate", "MT40"),
                                    ("dmcontrol", "dmcontrol_normalized_score", "DMC10")):
-            scores = {t: [or_nan(collect.task_score(t, r))] for t, r in run.tasks.items()
+            scores = {t: [or_nan(pretrain.task_score(t, r))] for t, r in run.tasks.items()
                       if collect.domain_of(t) == domain}
             row[f"{SHORT[domain]} tasks"] = len(scores)
             row[f"{MEASURE[domain]} IQM [95% CI]"] = aggregate(scores, resamples)
@@ -660,7 +663,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
         row["step"] = run.step
         rows.append(row)
         task_rows += [{"run": run.name, "task": t, "domain": collect.domain_of(t),
-                       "score": or_nan(collect.task_score(t, r)),
+                       "score": or_nan(pretrain.task_score(t, r)),
                        "success at any step": or_nan(r.get("success_rate_any")),
                        "normalized by own data": or_nan(r.get("normalized_score_own_data")),
                        "return": r["return"]}
@@ -973,14 +976,14 @@ def tsne_features(net, datasets: dict, layer: int, sequences: int, seed: int = 0
 
 def report_tsne(args, out: Path, written: list, notes: list) -> None:
     from sklearn.manifold import TSNE
-    ckpt = collect.read_checkpoint(args.tsne_checkpoint)
+    ckpt = plumbing.read_checkpoint(args.tsne_checkpoint)
     net = M.from_checkpoint(ckpt)
     layer = int(args.tsne_layer) if args.tsne_layer.isdigit() else -1
     if args.tsne_layer == "embedding":
         layer = 0
     if not 0 <= layer <= net.cfg.n_layer:
-        raise collect.UserError(f"--tsne-layer {args.tsne_layer}: use 'embedding' or a block "
-                                f"1..{net.cfg.n_layer}")
+        raise plumbing.UserError(f"--tsne-layer {args.tsne_layer}: use 'embedding' or a block "
+                                 f"1..{net.cfg.n_layer}")
     if args.tsne_tasks.isdigit():  # the first N pre-training tasks, domains in turn (paper: 10)
         pretrained = ckpt["config"]["tasks"]
         per_domain = [[t for t in pretrained if collect.domain_of(t) == d] for d in MEASURE]
@@ -1069,11 +1072,12 @@ def modulator_drift(run: Path) -> list[dict]:
     subs = sorted(p for p in run.glob("[0-9][0-9]-*") if (p / "state.pt").exists()
                   and (p / "done.json").exists() and not p.name.startswith("00-"))
     if len(subs) < 2:
-        raise collect.UserError(f"{run}: needs the state.pt of two finished tasks (continual.py "
-                                "--method l2m or l2m-oracle, run here: checkpoints are not in git)")
+        raise plumbing.UserError(f"{run}: needs the state.pt of two finished tasks (continual.py "
+                                 "--method l2m or l2m-oracle, run here: checkpoints are not in "
+                                 "git)")
     states = [torch.load(p / "state.pt", map_location="cpu", weights_only=True) for p in subs]
     if "peft.modulators.A.q" not in states[0]:
-        raise collect.UserError(f"{run}: no LoRA modulation pool in its state.pt")
+        raise plumbing.UserError(f"{run}: no LoRA modulation pool in its state.pt")
     targets = [k.rsplit(".", 1)[1] for k in states[0] if k.startswith("peft.modulators.A.")]
 
     def dW(sd, key):  # (n_layer, in, out) per target, flattened together
@@ -1081,7 +1085,7 @@ def modulator_drift(run: Path) -> list[dict]:
                           .flatten() for t in targets])
     rows = []
     for i, sub in enumerate(subs[:-1]):
-        trained = collect.read_json(sub / "done.json").get("keys_trained")
+        trained = plumbing.read_json(sub / "done.json").get("keys_trained")
         key = int(max(trained, key=trained.get)) if trained else i    # the oracle: no keys
         own = dW(states[i], key)
         rows.append({"task": sub.name, "key": key, "share": trained[str(key)] if trained else 1.0,
@@ -1098,7 +1102,7 @@ def report_collection(data: Path, out: Path, written: list, notes: list) -> None
     meta.json."""
     curves = {}
     for path in sorted(data.glob("*/*/meta.json")):
-        meta = collect.read_json(path)
+        meta = plumbing.read_json(path)
         if meta.get("eval_curve"):
             curves[meta["task"]] = meta
     if not curves:
@@ -1122,8 +1126,8 @@ def report_collection(data: Path, out: Path, written: list, notes: list) -> None
 
 
 def main(argv=None):
-    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--runs", default="runs",
                    help="folder holding the runs of pretrain.py, finetune.py and continual.py")
     p.add_argument("--out", default="results", help="where the tables (.md, .csv) and figures go")
@@ -1155,13 +1159,13 @@ def main(argv=None):
     root = Path(args.runs)
     out = Path(args.out)
     if args.resamples < 1 or args.tsne_sequences < 1:
-        raise collect.UserError("--resamples and --tsne-sequences must be at least 1")
+        raise plumbing.UserError("--resamples and --tsne-sequences must be at least 1")
     if not root.is_dir():
-        raise collect.UserError(f"{root}: no such folder; pass the --out folders of the stages as "
-                                "--runs")
+        raise plumbing.UserError(f"{root}: no such folder; pass the --out folders of the stages as "
+                                 "--runs")
     if args.tsne_checkpoint and not args.data:
-        raise collect.UserError("--tsne-checkpoint needs --data, the datasets of its sequences")
-    collect.check_writable(out, [out])
+        raise plumbing.UserError("--tsne-checkpoint needs --data, the datasets of its sequences")
+    plumbing.check_writable(out, [out])
     written, notes = [], []
     runs = find_runs(root, notes)
     if args.data:
@@ -1185,14 +1189,14 @@ def main(argv=None):
     # the record. What an earlier run made from datasets that this run lacks stays on record (its
     # files stay too): a clone without the datasets can then remake every other table of `out`
     out.mkdir(parents=True, exist_ok=True)
-    old = collect.read_json(out / "analyze.json") if (out / "analyze.json").exists() else {}
+    old = plumbing.read_json(out / "analyze.json") if (out / "analyze.json").exists() else {}
     made = [w.name for w in written]
     kept = [n for n in old.get("from_data", []) if n not in made and (out / n).exists()]
     if kept:
         notes.append("kept: made from datasets by an earlier run, not remade here: "
                      + ", ".join(kept))
     record = {"args": vars(args), "written": made, "from_data": from_data + kept}
-    collect.write_json(out / "analyze.json", record)
+    plumbing.write_json(out / "analyze.json", record)
     for note in notes:
         print(note)
     tables = [str(w) for w in written if w.suffix == ".md"]
@@ -1202,4 +1206,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    collect.run_main(main)
+    plumbing.run_main(main)

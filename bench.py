@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 import collect
+import plumbing
 import sac
 
 
@@ -129,7 +130,7 @@ def sac_updates_per_s(hidden: int, batch: int = 256, n: int = 200, compile: bool
                       warmup: int = 10) -> float:
     """SAC updates per second on random data (Meta-World sizes); compile and warm-up not timed."""
     cfg = sac.SACConfig(hidden=hidden, batch_size=batch, compile=compile, bf16=bf16,
-                            threads=threads)
+                        threads=threads)
     agent = sac.SAC(obs_dim, act_dim, cfg, seed=0)
     batches = sac_batches(batch, obs_dim, act_dim)
     for i in range(warmup):
@@ -255,7 +256,7 @@ def mddt_inputs(B, T=5, act_dims=(4, 6, 1, 2, 6), seed=0):
 def dtypes() -> tuple:
     """The dtypes worth timing here: fp32, and bf16 only where it is native (elsewhere it is
     emulated, slower than fp32, and no stage uses it)."""
-    return ("fp32", "bf16") if collect.bf16_available(torch.device("cpu")) else ("fp32",)
+    return ("fp32", "bf16") if plumbing.bf16_available(torch.device("cpu")) else ("fp32",)
 
 
 def matmul_peak(dtype, n=2048):
@@ -323,7 +324,7 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
     of two domains, in the dtype training uses here. Variants: the default (eager, fused AdamW) and
     --compile; at 1 and 2 threads. Each is timed over its last steps (compiling excluded)."""
     import pretrain
-    bf16 = collect.bf16_available(torch.device("cpu"))
+    bf16 = plumbing.bf16_available(torch.device("cpu"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         datasets = synthetic_datasets(Path(tmp) / "data")
@@ -354,7 +355,7 @@ def bench_train_loop(shapes=(("tiny", 64), ("small", 128)), steps=60, threads=(1
 
 def used_dtype() -> str:
     """What training runs in on this CPU: bf16 where it is native (AMX/AVX512-BF16), else fp32."""
-    return "bf16" if collect.bf16_available(torch.device("cpu")) else "fp32"
+    return "bf16" if plumbing.bf16_available(torch.device("cpu")) else "fp32"
 
 
 def bench_decode(size="small", n_envs=50):
@@ -432,7 +433,7 @@ def bench_l2m(size="small", batch=128, n_envs=50):
         nets[name] = net, method, net.configure_optimizer(0.0, 1e-4)
     mb, x = mddt_inputs(batch), mddt_inputs(n_envs, seed=1)
     task = torch.zeros(batch, dtype=torch.long)
-    bf16 = collect.bf16_available(torch.device("cpu"))
+    bf16 = plumbing.bf16_available(torch.device("cpu"))
 
     def train_step(name):
         net, method, opt = nets[name]
@@ -521,8 +522,8 @@ def bench_learn(tasks=("reach-v3", "button-press-v3", "drawer-open-v3", "window-
     for task in tasks:
         task = collect.canonical_task(task)
         if collect.domain_of(task) != "metaworld":
-            raise collect.UserError(f"bench learn uses Meta-World's scripted experts; "
-                                    f"{task} is not Meta-World")
+            raise plumbing.UserError(f"bench learn uses Meta-World's scripted experts; "
+                                     f"{task} is not Meta-World")
         with tempfile.TemporaryDirectory() as tmp:
             cpu0, wall0 = time.process_time(), time.perf_counter()
             root = Path(data_root or tmp)
@@ -566,14 +567,14 @@ def parse_overrides(text: str) -> dict:
         k, _, v = item.partition("=")
         kind = types.get(k.strip(), float if k.strip() in LEARN_DATA else None)
         if kind is None or not v:
-            raise collect.UserError(f"--set {item!r}: expected key=value with a TrainConfig "
-                                    f"field or {', '.join(LEARN_DATA)}")
+            raise plumbing.UserError(f"--set {item!r}: expected key=value with a TrainConfig "
+                                     f"field or {', '.join(LEARN_DATA)}")
         try:
             out[k.strip()] = (v.strip().lower() in ("1", "true", "yes") if kind is bool
                               else kind(v.strip()))
         except ValueError:
             kinds = {int: "an integer", float: "a number"}
-            raise collect.UserError(f"--set {item!r}: {k.strip()} needs {kinds.get(kind, kind)}")
+            raise plumbing.UserError(f"--set {item!r}: {k.strip()} needs {kinds.get(kind, kind)}")
     if "episodes" in out:
         out["episodes"] = int(out["episodes"])
     return out
@@ -591,8 +592,8 @@ LARGE = {"data": dict(n=10_000_000), "sac": dict(widths=(256, 1024)),
 
 
 def main():
-    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=collect.HelpFormatter)
+    p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=plumbing.HelpFormatter)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--only", default=",".join(k for k in SECTIONS if k not in NOT_DEFAULT),
                    help=f"comma-separated sections of {', '.join(SECTIONS)}")
@@ -614,8 +615,8 @@ def main():
     SECTIONS["experts"] = lambda: bench_experts(tasks)
     bad = [s for s in names if s not in SECTIONS]
     if bad:
-        raise collect.UserError(f"unknown section(s) {', '.join(bad)}; choose from "
-                                f"{', '.join(SECTIONS)}")
+        raise plumbing.UserError(f"unknown section(s) {', '.join(bad)}; choose from "
+                                 f"{', '.join(SECTIONS)}")
     result = {"machine": {"cpu": platform.processor() or platform.machine(),
                           "cores": os.cpu_count(), "python": platform.python_version()}}
     for name in names:
@@ -632,4 +633,4 @@ def main():
 
 
 if __name__ == "__main__":
-    collect.run_main(main)
+    plumbing.run_main(main)

@@ -3,7 +3,6 @@
     python collect.py --suite mt40+dmc10                  # scripted + shipped experts -> data/small
     python collect.py --suite dmc6 --policy sac           # SAC's replay buffer (the paper's)
     python collect.py --tasks cheetah-run --train-experts # a DMControl expert -> experts/
-    python collect.py --import PATH --out data/paper      # the authors' released datasets
     python collect.py --check                             # validate data/small
 
 Everything later reads what this file writes:
@@ -16,19 +15,16 @@ Everything later reads what this file writes:
     `meta.json` (statistics, settings, sha256 of each array). `load_dataset` memory-maps and
     validates it and samples context windows by index arithmetic, so a 100M-transition dataset
     never has to fit in memory.
-  * The paper's metrics: `task_score` (success at the last step; DMControl's score normalized by
-    the authors' constants).
+  * DMControl's score normalized by the authors' constants (`normalized_score`).
   * Collectors: `scripted` (Meta-World's experts, holding success), `expert` (the shipped DMControl
     SAC actors), `sac` (the paper's: the whole replay buffer of a SAC agent, sac.py), `random`;
     the first two under a noise schedule from random to competent, the shape of a replay buffer.
-  * The plumbing every stage imports (one-line errors, the argument parser, atomic files, progress
-    with an ETA), at the end: the first stage is where shared code lives.
+    `import_data.py` converts the authors' released datasets into this format.
 """
 from __future__ import annotations
 
 import argparse
 import functools
-import hashlib
 import json
 import math
 import multiprocessing
@@ -46,7 +42,9 @@ import numpy as np
 import torch
 
 import sac
-from sac import SAC, SACConfig
+from plumbing import (ArgumentParser, HelpFormatter, Progress, UserError, bf16_available,
+                      check_writable, pid_alive, run_main, sha256, write_json)
+from sac import SACConfig
 
 # --------------------------------------------------------------------------------------------------
 # Facts from the paper and the authors' release (appendix 'Environments', 'MDDT', 'Dataset')
@@ -76,11 +74,11 @@ MAX_ACT_DIM = 6     # actions are padded to 6 tokens
 UNIFIED_LAYOUT = {
     "orientations": (0, 14), "velocity": (14, 27), "position": (41, 8), "touch": (49, 5),
     "target_position": (54, 2), "dist_to_target": (56, 1), "joint_angles": (57, 21),
-    "upright": (78, 1),
-    "target": (79, 3), "head_height": (82, 1), "extremities": (83, 12), "torso_vertical": (95, 3),
-    "com_velocity": (98, 3), "arm_pos": (101, 16), "arm_vel": (117, 8), "hand_pos": (125, 4),
-    "object_pos": (129, 4), "object_vel": (133, 3), "target_pos": (136, 4), "orientation": (140, 2),
-    "to_target": (142, 2), "joints": (144, 14), "body_velocities": (158, 45), "height": (203, 1),
+    "upright": (78, 1), "target": (79, 3), "head_height": (82, 1), "extremities": (83, 12),
+    "torso_vertical": (95, 3), "com_velocity": (98, 3), "arm_pos": (101, 16), "arm_vel": (117, 8),
+    "hand_pos": (125, 4), "object_pos": (129, 4), "object_vel": (133, 3), "target_pos": (136, 4),
+    "orientation": (140, 2), "to_target": (142, 2), "joints": (144, 14),
+    "body_velocities": (158, 45), "height": (203, 1),
 }
 # RTGs land roughly in [0, 10] (section 2.3)
 REWARD_SCALE = {"metaworld": 200.0, "dmcontrol": 100.0}
@@ -101,20 +99,20 @@ DMC_RANDOM_AND_DATA_MEAN = {
 PAPER_TARGET_RETURN = {
     "assembly": 1285.642, "basketball": 1597.018, "bin-picking": 1308.598, "box-close": 1127.9013,
     "button-press": 1604.5227, "button-press-topdown": 1384.7,
-    "button-press-topdown-wall": 1388.598,
-    "button-press-wall": 1614.572, "coffee-button": 1698.32, "coffee-pull": 1475.0727,
-    "coffee-push": 1694.6847, "dial-turn": 1887.328, "disassemble": 1536.4567, "door-close": 1587.8,
-    "door-lock": 1831.5373, "door-open": 1608.812, "door-unlock": 1794.7213, "drawer-close": 1880.0,
-    "drawer-open": 1762.81, "faucet-close": 1798.588, "faucet-open": 1783.7487, "hammer": 1724.842,
+    "button-press-topdown-wall": 1388.598, "button-press-wall": 1614.572, "coffee-button": 1698.32,
+    "coffee-pull": 1475.0727, "coffee-push": 1694.6847, "dial-turn": 1887.328,
+    "disassemble": 1536.4567, "door-close": 1587.8, "door-lock": 1831.5373, "door-open": 1608.812,
+    "door-unlock": 1794.7213, "drawer-close": 1880.0, "drawer-open": 1762.81,
+    "faucet-close": 1798.588, "faucet-open": 1783.7487, "hammer": 1724.842,
     "hand-insert": 1789.0467, "handle-press": 1929.8347, "handle-press-side": 1897.76,
     "handle-pull": 1759.07, "handle-pull-side": 1710.8367, "lever-pull": 1677.1973,
     "peg-insert-side": 1695.9867, "peg-unplug-side": 1619.82, "pick-out-of-hole": 1588.1173,
     "pick-place": 1300.692, "pick-place-wall": 1654.644, "plate-slide": 1713.0807,
-    "plate-slide-back": 1806.1567, "plate-slide-back-side": 1833.7033, "plate-slide-side": 1748.304,
-    "push": 1791.2247, "push-back": 1564.7233, "push-wall": 1746.7047, "reach": 1905.1067,
-    "reach-wall": 1863.1053, "shelf-place": 1513.3307, "soccer": 1706.2247, "stick-pull": 1551.368,
-    "stick-push": 1629.2633, "sweep": 1560.82, "sweep-into": 1815.9427, "window-close": 1559.3093,
-    "window-open": 1717.4207,
+    "plate-slide-back": 1806.1567, "plate-slide-back-side": 1833.7033,
+    "plate-slide-side": 1748.304, "push": 1791.2247, "push-back": 1564.7233,
+    "push-wall": 1746.7047, "reach": 1905.1067, "reach-wall": 1863.1053, "shelf-place": 1513.3307,
+    "soccer": 1706.2247, "stick-pull": 1551.368, "stick-push": 1629.2633, "sweep": 1560.82,
+    "sweep-into": 1815.9427, "window-close": 1559.3093, "window-open": 1717.4207,
     "ball_in_cup-catch": 1000.0, "cartpole-balance": 993.194, "cartpole-swingup": 857.492,
     "cheetah-run": 451.274, "finger-spin": 987.0, "finger-turn_easy": 1000.0,
     "finger-turn_hard": 1000.0, "fish-upright": 999.433, "hopper-stand": 975.575,
@@ -332,8 +330,7 @@ class VecEnv:
             self.obs[i], rewards[i] = obs, r
             self.returns[i] += r
             self.lengths[i] += 1
-            # success as the authors' code records it: the flag at the episode's last step;
-            # success_any: at any step
+            # success as the authors' code records it: the flag at the last step; _any: any step
             self.success[i] = info.get("success", False)
             self.success_any[i] |= self.success[i]
             self.done[i] = term or trunc
@@ -381,8 +378,7 @@ def write_dataset(folder: Path, task: str, arrays: dict, info: dict) -> Path:
 
 
 def is_complete(folder: Path, task: str) -> bool:
-    spec = task_spec(task)
-    return (Path(folder) / spec.domain / spec.name / "meta.json").exists()
+    return (Path(folder) / task_spec(task).domain / canonical_task(task) / "meta.json").exists()
 
 
 class Dataset:
@@ -442,7 +438,7 @@ def remake_hint(path: Path, meta: dict | None = None) -> str:
     root, how = path.parent.parent, (meta or {}).get("collector")
     if how == "import":
         src = meta.get("source", "PATH")
-        return f"import it again from the authors' files: `collect.py --import {src} --out {root}`"
+        return f"import it again from the authors' files: `import_data.py {src} --out {root}`"
     policy = f" --policy {how}" if how in ("sac", "scripted", "random") else ""
     return (f"remove {path} and collect it again: `collect.py --tasks {path.name}{policy} "
             f"--out {root}`")
@@ -456,7 +452,7 @@ def load_dataset(path, verify: bool = True) -> Dataset:
     if not (path / "meta.json").exists():
         what = "no dataset" if not path.exists() else "an incomplete dataset (no meta.json)"
         raise UserError(f"{path}: {what}; make it with `python collect.py --tasks {path.name} "
-                        f"--out {path.parent.parent}` or import the authors' data with `--import`")
+                        f"--out {path.parent.parent}` or import the authors' with import_data.py")
     try:
         meta = json.loads((path / "meta.json").read_text())
         spec = task_spec(meta["task"])
@@ -515,45 +511,6 @@ def own_data_score(task: str, score: float, meta: dict) -> float | None:
     random = DMC_RANDOM_AND_DATA_MEAN[paper_name(canonical_task(task))][0]
     data_mean = meta["return_mean"]
     return (score - random) / (data_mean - random) if data_mean > random else None
-
-
-def task_score(task: str, result: dict) -> float:
-    """The paper's per-task measure of one evaluated task: the success rate on Meta-World, the
-    normalized score (paper constants) of its mean return on DMControl."""
-    if domain_of(task) == "metaworld":
-        return result["success_rate"]
-    return normalized_score(task, result["return"])
-
-
-def key_shares(counts) -> dict:
-    """Selection counts per key (K,) -> {key index: its share}, largest first, shares >= 0.005
-    (rounded to 3 digits): which keys of a pool a task used."""
-    counts = np.asarray(counts, float)
-    total = counts.sum()
-    if total == 0:
-        return {}
-    order = np.argsort(-counts, kind="stable")
-    return {str(k): round(float(counts[k] / total), 3) for k in order if counts[k] / total >= 0.005}
-
-
-def top_keys(shares: dict | None, n: int = 3) -> str:
-    """key_shares' {key: share} -> '3 (0.91), 7 (0.09)': the n most selected; '' for none."""
-    return ", ".join(f"{k} ({v:.2f})" for k, v in list((shares or {}).items())[:n])
-
-
-def aggregate_scores(per_task: dict) -> dict:
-    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's
-    'Mean Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
-    normalized score."""
-    mw = [r for t, r in per_task.items() if domain_of(t) == "metaworld"]
-    dmc = [task_score(t, r) for t, r in per_task.items() if domain_of(t) == "dmcontrol"]
-    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
-    if mw:
-        agg["metaworld_success_rate"] = float(np.mean([r["success_rate"] for r in mw]))
-        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in mw]))
-    if dmc:
-        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
-    return agg
 
 
 # --------------------------------------------------------------------------------------------------
@@ -621,19 +578,15 @@ def noise_schedule(episodes: int, start: float, end: float, frac: float) -> np.n
 
 
 class HoldingExpert:
-    """Meta-World's scripted expert, ending its episodes deep inside the success region, with a hold
-    that a policy can imitate from what it observes.
-
-    The scripted policies never stop: after succeeding they push on (door-open drives on toward the
-    handle, handle-press presses the handle past its target) and leave the region before the last
-    step, where the paper's metric reads success. Here the expert goes on past the first success
-    while it still brings the object nearer its goal at a creep (the task's `obj_to_target` falls by
-    more than SETTLE a step, yet is more than SETTLE_HORIZON such steps away; an object arriving
-    faster coasts in by itself), for at most SETTLE_STEPS steps, so that the hold starts well inside
-    the region, not at its edge. Then it damps the hand to rest, a = -HOLD_DAMPING * (hand - the
-    hand a frame before), with that step's gripper effort: a function of the observation alone
-    (which holds the previous frame), 0 once the hand is still. A task in HOLD_BEYOND also pulls toward a point a few cm on,
-    along its object's way to the goal. When success is lost the expert takes over again.
+    """Meta-World's scripted expert, ending its episodes inside the success region with a hold a
+    policy can imitate from what it observes. The scripted policies never stop: past success they
+    push on and leave the region before the last step, where the paper's metric reads success:
+    1) settle: past the first success the expert goes on while its object still creeps nearer the
+       goal (obj_to_target falls by > SETTLE a step, yet is > SETTLE_HORIZON such steps away), at
+       most SETTLE_STEPS steps, so that the hold starts inside the region, not at its edge;
+    2) hold: damp the hand to rest, a = -HOLD_DAMPING * (hand - the hand a frame before) with that
+       step's grip: a function of the observation alone, which holds the previous frame; a task in
+       HOLD_BEYOND also pulls toward a point a few cm on. Lost success: the expert takes over.
     hold=False: the plain expert."""
 
     def __init__(self, name: str, hold: bool = True):
@@ -702,16 +655,17 @@ def collect_scripted(task: str, episodes: int, seed: int, noise_start: float = 1
 def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0,
                    noise_end: float = 0.0, noise_frac: float = 0.25, progress=None,
                    root: Path | None = None) -> tuple[dict, dict]:
-    """A shipped DMControl expert (see `train_expert`) under the same schedule; its competent
-    steps sample the SAC policy, as the actions in a replay buffer are."""
+    """A shipped DMControl expert (see `ship_expert`) under the same schedule; its competent
+    steps sample the SAC policy, as a replay buffer's do. Its fp32 actor rounds as the CPU's
+    kernels do, so two CPU models may write two datasets (Meta-World's scripted data is one)."""
     spec, root = task_spec(task), root or EXPERTS
-    expert, rng = Expert(task, root), np.random.default_rng(seed)
+    expert, rng = load_expert(task, root), np.random.default_rng(seed)
     eps = noise_schedule(episodes, noise_start, noise_end, noise_frac)
 
     def policy(obs, ep, info):
         if rng.random() < eps[ep]:
             return rng.uniform(-1, 1, spec.act_dim)
-        return expert.act(obs[spec.index], rng)
+        return expert.act(obs[spec.index], deterministic=False, rng=rng)
 
     data = rollout(task, episodes, seed, policy, progress)
     return data, {"collector": "expert", "expert_sha256": sha256(expert_path(task, root)),
@@ -719,8 +673,8 @@ def collect_expert(task: str, episodes: int, seed: int, noise_start: float = 1.0
 
 
 # Episodes a task for the scripted and expert collectors: 100K transitions, 1/20 of the paper's
-# Meta-World data and 1/10 of its DMControl data (appendix 'Dataset'). On fewer a small model fits
-# the data and then fails in closed loop (results/README.md, "The data")
+# Meta-World data and 1/10 of its DMControl data (appendix 'Dataset'); on fewer, a small model
+# fits the data and then fails in closed loop
 EPISODES = {"metaworld": 500, "dmcontrol": 100}
 
 
@@ -738,15 +692,13 @@ SAC_PRESETS = {
     # seconds: for tests and `reproduce.sh tiny`, where SAC only has to run, not to learn
     "tiny": {"metaworld": dict(hidden=64, steps=2_000), "dmcontrol": dict(hidden=64, steps=2_000)},
 }
-# SACConfig fields that only change speed: a run may resume with other values of these
-SPEED_FIELDS = ("compile", "bf16", "threads")
 
 
 class RawObs:
     """SAC learns from the task's own observation dims, not the zero-padded unified state."""
 
     def __init__(self, env):
-        self.env, self.index = env, env.spec.index
+        self.env, self.index, self.act_dim = env, env.spec.index, env.spec.act_dim
 
     def reset(self):
         obs, info = self.env.reset()
@@ -763,40 +715,6 @@ class RawObs:
         self.env.set_rng_state(state)
 
 
-def _tensors(x):
-    """numpy arrays -> tensors, recursively: a checkpoint torch.load(weights_only=True) can read."""
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(x.copy())
-    if isinstance(x, dict):
-        return {k: _tensors(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_tensors(v) for v in x]
-    return x.item() if isinstance(x, np.generic) else x
-
-
-def read_sac_state(state_file: Path, cfg: SACConfig, steps: int) -> dict:
-    """A killed run's SAC state, checked against this run's settings; any problem is one UserError
-    that names the resume folder to delete (never torch's advice to unpickle it with
-    weights_only=False, which could run code)."""
-    fresh = f"delete {state_file.parent} to start this task's SAC run afresh"
-    try:
-        state = torch.load(state_file, weights_only=True)
-        saved = state["agent"]["config"]
-        step = int(state["step"])
-    except Exception as e:   # truncated, foreign or from another version; torch raises many kinds
-        raise UserError(f"{state_file}: unreadable SAC resume state ({type(e).__name__}); {fresh}")
-    mine = asdict(cfg)
-    diff = [f"{k}={saved.get(k)!r}, now {v!r}" for k, v in mine.items()
-            if k not in SPEED_FIELDS and saved.get(k) != v]
-    if diff:
-        raise UserError(f"{state_file}: saved by a run with other settings ({'; '.join(diff)}); "
-                        f"resume with that run's --preset, or {fresh}")
-    if step > steps:
-        raise UserError(f"{state_file}: the saved run is at step {step}, past --steps {steps}; "
-                        f"give --steps {step} or more, or {fresh}")
-    return state
-
-
 def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str = "",
                 preset: str = "small", eval_every: int = 10_000, eval_episodes: int = 10,
                 ckpt_every: int = 10_000, compile: bool = True,
@@ -811,22 +729,16 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
                    bf16=bf16 and bf16_available(torch.device("cpu")))
     steps = p["steps"] if steps is None else steps
     state_file = Path(out) / spec.domain / f".{spec.name}.partial" / "sac_state.pt"
-    state = None
-    if state_file.exists():
-        state = read_sac_state(state_file, cfg, steps)
+    state = sac.read_state(state_file, cfg, steps) if state_file.exists() else None
+    if state:
         print(f"{label}: resuming SAC at step {state['step']}", file=sys.stderr)
-
-    def on_checkpoint(s):
-        state_file.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
-
     prog, t0 = Progress(steps, label), time.time()
     start = state["step"] if state else 0
     res = sac.train(RawObs(make_env(task, seed)), steps, cfg, seed,
                     progress=lambda t, s: prog.update(t, f"episode return {s['return']:.1f}"),
                     eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
                     eval_episodes=eval_episodes, state=state, checkpoint_every=ckpt_every,
-                    on_checkpoint=on_checkpoint, act_dim=spec.act_dim)
+                    on_checkpoint=lambda s: sac.save_state(state_file, s), act_dim=spec.act_dim)
     wall = time.time() - t0
     phases = max(steps - max(start, cfg.learning_starts), 0) // cfg.update_every
     updates = phases * cfg.gradient_steps
@@ -841,15 +753,11 @@ def collect_sac(task: str, steps: int | None, seed: int, out: Path, label: str =
 
 
 # --------------------------------------------------------------------------------------------------
-# DMControl experts. The paper's data is SAC's replay buffer after 1M steps, many CPU-hours a task.
-# Instead, SAC trains once per task until its deterministic return passes the authors'
-# data mean, its actor ships in experts/ (fp16, weights only), and `--policy expert` rolls it out
-# under the scripted collector's noise schedule: a task's dataset in seconds. Its float32 actor
-# rounds as the CPU's kernels do, so two CPU models may write two datasets (Meta-World's are one).
+# DMControl experts: the paper's data is SAC's replay buffer after 1M steps, CPU-hours a task.
+# Instead SAC trains once per task to the authors' data mean, its actor ships in experts/, and
+# `--policy expert` rolls it out under the noise schedule: a task's dataset in seconds.
 
 EXPERTS = Path(__file__).resolve().parent / "experts"
-# 2 hidden layers (standard SAC) instead of the paper's 3: twice the updates/s on a CPU core
-EXPERT_SAC = dict(hidden=256, n_hidden=2)
 EXPERT_MARGIN = 0.05  # the experts through walker-stand and finger-spin trained to 0.1
 
 
@@ -865,371 +773,23 @@ def expert_path(task: str, root: Path = EXPERTS) -> Path:
     return Path(root) / f"{task}.pt"
 
 
-def save_expert(path: Path, task: str, agent: SAC) -> None:
-    cfg = agent.cfg
-    atomic_write(path, lambda tmp: torch.save({
-        "task": task,
-        "sac": {k: getattr(cfg, k) for k in ("hidden", "n_hidden", "ln_act", "leaky_slope")},
-        "actor": {k: v.half() for k, v in agent.actor.items()}}, tmp))
+def load_expert(task: str, root: Path = EXPERTS) -> sac.Expert:
+    return sac.Expert(expert_path(task, root), task_spec(task).obs_dim)
 
 
-class Expert:
-    """A shipped actor: obs (raw task dims,) -> action in [-1, 1]; deterministic or sampled."""
-
-    def __init__(self, task: str, root: Path = EXPERTS):
-        path = expert_path(task, root)
-        if not path.exists():
-            have = sorted(p.stem for p in Path(root).glob("*.pt"))
-            raise UserError(f"{path}: no expert for {task} (experts exist for "
-                            f"{', '.join(have) or 'no task'}); train one with "
-                            f"`python collect.py --tasks {task} --train-experts`, or use "
-                            f"--policy sac")
-        try:
-            ckpt = torch.load(path, weights_only=True)
-            self.cfg = SACConfig(**ckpt["sac"], compile=False, bf16=False)
-            self.actor = {k: v.float() for k, v in ckpt["actor"].items()}
-            ok = ckpt["task"] == task and self.actor["in_w"].shape[1] == task_spec(task).obs_dim
-        except Exception as e:   # torn, foreign, or from another version
-            raise UserError(f"{path}: unreadable expert ({type(e).__name__}); restore it with "
-                            f"`git checkout -- {path}` or train it again with `python collect.py "
-                            f"--tasks {task} --train-experts`")
-        if not ok:
-            raise UserError(f"{path}: holds an expert for another task or observation size; "
-                            f"restore it with `git checkout -- {path}`")
-
-    @torch.inference_mode()
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(obs, np.float32))[None]
-        noise = None if rng is None else torch.from_numpy(
-            rng.standard_normal((1, self.actor["out_w"].shape[-1] // 2)).astype(np.float32))
-        return sac.policy(self.actor, x, self.cfg, noise)[0][0].numpy()
-
-
-def train_expert(task: str, seed: int = 0, max_steps: int = 500_000, eval_every: int = 5_000,
-                 eval_episodes: int = 10, confirm_episodes: int = 50, final_episodes: int = 20,
-                 root: Path = EXPERTS, work: Path = Path("runs/experts"),
-                 compile: bool = True) -> dict:
-    """Train SAC on a DMControl task until its deterministic return over `eval_episodes` reaches
-    `expert_target` and, on `confirm_episodes` fresh episodes, still does (the best of many short
-    evaluations overstates a policy that sometimes falls); ship that actor (at `max_steps`: the
-    best by evaluation), evaluate it on `final_episodes` unseen episodes and write root/<task>.pt
-    and root/<task>.json (the learning curve and the figures). A killed run resumes from
-    work/.<task>.partial/ (its replay buffer: not for git)."""
-    spec = task_spec(task)
-    if spec.domain != "dmcontrol":
+def ship_expert(task: str, seed: int = 0, max_steps: int = 500_000, root: Path = EXPERTS,
+                **kw) -> dict:
+    """Train `task`'s expert (sac.train_expert, to `expert_target`) into root/<task>.pt; its
+    figures and learning curve, beside the paper's constants, into root/<task>.json."""
+    if domain_of(task) != "dmcontrol":
         raise UserError(f"--train-experts trains DMControl experts; {task} is Meta-World (its "
                         "scripted experts ship with metaworld)")
-    cfg = SACConfig.dmcontrol(**EXPERT_SAC, compile=compile, bf16=False)
-    target, (random, data_mean) = expert_target(task), DMC_RANDOM_AND_DATA_MEAN[task]
-    partial = Path(work) / f".{task}.partial"
-    state_file, best_file = partial / "sac_state.pt", partial / "best.pt"
-    state = read_sac_state(state_file, cfg, max_steps) if state_file.exists() else None
-    best = {"return": -math.inf, "step": 0, "cpu_s": 0.0, "confirmations": []}
-    if state is not None:
-        best.update(state["best"])
-        print(f"{task}: resuming SAC at step {state['step']}", file=sys.stderr)
-    confirmations = best["confirmations"]   # [step, return on fresh episodes] of each try
-    cpu0 = time.process_time() - best["cpu_s"]      # CPU seconds, summed over resumed runs
-    prog = Progress(max_steps, f"expert {task}")
-
-    confirm_env = RawObs(make_env(task, seed + 30_000))
-
-    def on_eval(t, ret, agent):
-        partial.mkdir(parents=True, exist_ok=True)
-        if ret > best["return"]:
-            best.update({"return": ret, "step": t})
-            save_expert(best_file, task, agent)
-        if ret < target:
-            return False
-        confirmed = sac.evaluate(agent, confirm_env, confirm_episodes)[0]
-        confirmations.append([t, confirmed])
-        if confirmed >= target:   # this actor ships
-            best.update({"return": ret, "step": t})
-            save_expert(best_file, task, agent)
-        return confirmed >= target
-
-    def on_checkpoint(s):
-        best["cpu_s"] = time.process_time() - cpu0
-        s["best"] = dict(best)   # serialised at once: a shallow copy is enough
-        partial.mkdir(parents=True, exist_ok=True)
-        atomic_write(state_file, lambda tmp: torch.save(_tensors(s), tmp))
-
-    res = sac.train(RawObs(make_env(task, seed)), max_steps, cfg, seed,
-                    progress=lambda t, s: prog.update(
-                        t, f"return {s['return']:.0f}, best eval {best['return']:.0f} "
-                           f"(target {target:.0f})"),
-                    eval_env=RawObs(make_env(task, seed + 10_000)), eval_every=eval_every,
-                    eval_episodes=eval_episodes, state=state, checkpoint_every=50_000,
-                    on_checkpoint=on_checkpoint, act_dim=spec.act_dim, on_eval=on_eval)
-    cpu_s = time.process_time() - cpu0
-    # the shipped (fp16) actor, on episodes neither training nor its evaluations saw
-    Path(root).mkdir(parents=True, exist_ok=True)
-    os.replace(best_file, expert_path(task, root))
-    expert = Expert(task, root)
-    final = rollout(task, final_episodes, seed + 20_000,
-                    lambda obs, ep, info: expert.act(obs[spec.index]))
-    rets = episode_stats(final["rewards"], final["episode_ends"])
-    info = {"task": task, "seed": seed, "steps": int(res["state"]["step"]),
-            "best_eval_step": best["step"], "best_eval_return": best["return"],
-            "return_mean": float(np.mean(rets)), "return_std": float(np.std(rets)),
-            "confirmations": confirmations, "final_episodes": final_episodes,
-            "target": target, "paper_random": random,
-            "paper_data_mean": data_mean, "cpu_s": round(cpu_s, 1), "sac": asdict(cfg),
-            "eval_curve": res["curve"]}
+    random, data_mean = DMC_RANDOM_AND_DATA_MEAN[task]
+    info = {**sac.train_expert(lambda s: RawObs(make_env(task, s)), expert_target(task),
+                               expert_path(task, root), seed, max_steps, **kw),
+            "paper_random": random, "paper_data_mean": data_mean}
     write_json(Path(root) / f"{task}.json", info)
-    shutil.rmtree(partial, ignore_errors=True)
     return info
-
-
-# --------------------------------------------------------------------------------------------------
-# Import of the authors' released datasets
-
-def _read_arrays(f: Path, allow_pickle: bool):
-    if f.suffix == ".pkl" and not allow_pickle:
-        raise UserError(f"{f}: a .pkl file can run code when it is loaded; pass --allow-pickle "
-                        "only if you trust its source")
-    try:
-        if f.suffix == ".pkl":
-            import pickle
-            with open(f, "rb") as fh:
-                return pickle.load(fh)
-        if f.suffix in (".hdf5", ".h5"):
-            import h5py
-            with h5py.File(f, "r") as h:
-                return {k: h[k][()] for k in h.keys()}
-        with np.load(f, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except Exception as e:   # numpy, zipfile, h5py and pickle each raise their own kinds
-        raise UserError(f"{f}: unreadable ({type(e).__name__}): a truncated download or not a "
-                        f"{f.suffix} file; fetch it again from the authors' release")
-
-
-def _pick(d: dict, f: Path, *names):
-    for n in names:
-        if n in d:
-            return np.asarray(d[n])
-    raise UserError(f"{f}: no {' or '.join(names)} array (has {', '.join(d)})")
-
-
-def import_datasets(src, out, allow_pickle: bool = False) -> list[Path]:
-    """Convert the authors' layouts into ours: a folder of per-trajectory files (`states`,
-    `actions`, `rewards`, `dones`) named after its task, or one file per task holding a flat replay
-    buffer (`observations`, `next_observations`, `actions`, `rewards`, `dones`), named like
-    `cartpole_balance.npz`."""
-    src = Path(src)
-    if not src.exists():
-        raise UserError(f"{src}: no such file or folder to import")
-    files = [src] if src.is_file() else sorted(
-        p for p in src.rglob("*") if p.suffix in (".npz", ".hdf5", ".h5", ".pkl"))
-    if not files:
-        raise UserError(f"{src}: no .npz, .hdf5 or .pkl files to import")
-    episodes: dict[str, list] = {}   # task -> list of (obs, act, rew, dones)
-    for f in files:
-        data = _read_arrays(f, allow_pickle)
-        trajs = data if isinstance(data, list) else [data]
-        for d in trajs:
-            flat = "observations" in d   # a replay buffer: the file names the task
-            task = canonical_task(f.stem if flat else f.parent.name)
-            obs = _pick(d, f, "observations", "states")
-            dones = _pick(d, f, "dones", "terminals")
-            episodes.setdefault(task, []).append(
-                (obs, _pick(d, f, "actions"), _pick(d, f, "rewards"), dones.astype(bool), flat))
-    written = []
-    for task, parts in episodes.items():
-        spec = task_spec(task)
-        obs = np.concatenate([p[0] for p in parts]).astype(np.float32)
-        if obs.ndim != 2 or obs.shape[1] not in (spec.obs_dim, STATE_DIM):
-            raise UserError(f"{task}: observations of shape {obs.shape}, expected "
-                            f"(N, {spec.obs_dim}) or (N, {STATE_DIM})")
-        if obs.shape[1] == STATE_DIM:   # already unified: keep the task's own dims
-            obs = obs[:, spec.index]
-        act = [p[1].reshape(len(p[1]), -1)[:, : spec.act_dim] for p in parts]
-        act = np.concatenate(act).astype(np.float32)
-        rew = np.concatenate([p[2].reshape(-1) for p in parts]).astype(np.float32)
-        ends, offset = [], 0
-        for o, _, _, dones, flat in parts:
-            n = len(o)
-            if not flat:
-                e = [n]                               # one file, one trajectory
-            elif dones.any():
-                e = list(np.flatnonzero(dones) + 1)
-            elif n % spec.max_steps == 0:             # time-limit ends are often not marked as done
-                e = list(range(spec.max_steps, n + 1, spec.max_steps))
-            else:
-                raise UserError(f"{task}: no episode ends (dones) and {n} transitions are not "
-                                f"whole {spec.max_steps}-step episodes")
-            if e[-1] != n:
-                e.append(n)
-            ends += [offset + x for x in e]
-            offset += n
-        if np.abs(act).max() > 1.0 + 1e-6:
-            raise UserError(f"{task}: imported actions outside [-1, 1]")
-        data = {"observations": obs, "actions": np.clip(act, -1, 1), "rewards": rew,
-                "episode_ends": np.array(ends, np.int64)}
-        written.append(write_dataset(out, task, data, {"collector": "import", "source": str(src)}))
-        print(f"imported {task}: {len(rew)} transitions, {len(ends)} episodes -> {written[-1]}")
-    return written
-
-
-# --------------------------------------------------------------------------------------------------
-# Plumbing every stage imports: one-line errors, the argument parser, atomic files, progress
-
-class UserError(Exception):
-    """Bad input. The scripts print it as one line, without a traceback, and exit with code 2."""
-
-
-def run_main(main) -> None:
-    """Run a stage's `main()`; bad input, or a training run gone NaN, ends as one clear line
-    instead of a traceback."""
-    try:
-        main()
-    except (UserError, FloatingPointError) as e:   # the latter: a training run gone NaN
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse whose own errors (an unknown flag, a non-number) are one UserError line too."""
-
-    def error(self, message):
-        raise UserError(f"{message} (see --help)")
-
-
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """--help shows every flag's default; a flag whose default is None explains it in its help."""
-
-    def _get_help_string(self, action):
-        return action.help if action.default is None else super()._get_help_string(action)
-
-
-def bf16_available(device: torch.device) -> bool:
-    """Whether bf16 is native here: a GPU that supports it, or a CPU with AMX or AVX512-BF16.
-    Elsewhere a CPU emulates bf16, several times slower than fp32, so every stage runs fp32."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return bool(getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)()
-                or getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
-
-
-class Progress:
-    def __init__(self, total: int, label: str = "", unit: str = "steps"):
-        self.total, self.label, self.unit = total, label, unit
-        self.start = self.last = time.time()
-        self.done0 = None
-
-    def update(self, done: int, extra: str = "", force: bool = False):
-        now = time.time()
-        if self.done0 is None:
-            self.done0 = done  # resumed runs: the rate counts only this process's work
-        if not force and now - self.last < 1.0 and done < self.total:
-            return
-        self.last = now
-        rate = (done - self.done0) / max(now - self.start, 1e-9)
-        eta = (self.total - done) / rate if rate > 0 else float("inf")
-        eta_s = time.strftime("%H:%M:%S", time.gmtime(eta)) if eta < 1e6 else "?"
-        print(f"\r{self.label} {done}/{self.total} ({100 * done / max(self.total, 1):.0f}%) "
-              f"{rate:,.0f} {self.unit}/s ETA {eta_s} {extra}   ", end="", file=sys.stderr,
-              flush=True)
-        if done >= self.total:
-            print(file=sys.stderr, flush=True)
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 24), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def atomic_write(path, write) -> None:
-    """Write a file so that a kill mid-write leaves the old file (or none), never a torn one:
-    `write(tmp)` writes a temporary file beside `path`, which is then renamed over it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json(path, obj) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(obj, indent=1)))
-
-
-def read_json(path) -> dict:
-    """A JSON file of a run or dataset; a torn or invalid one is one UserError naming it."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: corrupt JSON ({e}); the run that wrote it was killed or the file "
-                        "was edited: remove that run folder and run it again")
-
-
-# Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
-# the value every run made before them trained with: a config.json without one ran with this.
-SETTINGS_ADDED = {"lr_schedule": "constant", "state_stats": "base"}
-
-
-def read_jsonl(path, upto: int | None = None) -> list[dict]:
-    """The records of a .jsonl file (metrics.jsonl; none if it is missing). A torn last line (a run
-    killed mid-write) is dropped, a bad line before it is a corrupt file; `upto`: only the records
-    of steps up to it (a resumed run drops what it logged after its checkpoint)."""
-    lines = Path(path).read_text().splitlines() if Path(path).exists() else []
-    records = []
-    for i, line in enumerate(lines):
-        try:
-            records.append(json.loads(line))
-        except ValueError:
-            if i < len(lines) - 1:
-                raise UserError(f"{path}: corrupt JSON on line {i + 1}; remove that run folder "
-                                "and run it again")
-    return [r for r in records if upto is None or r["step"] <= upto]
-
-
-def last_evaluation(run) -> dict | None:
-    """A run folder's latest evaluation, {"step", "aggregate", "tasks", "acting_dtype"}, from its
-    metrics.jsonl (the one place an evaluation is stored); None before the first."""
-    evals = [r for r in read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
-    if not evals:
-        return None
-    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"],
-            "acting_dtype": evals[-1].get("acting_dtype")}   # None: acted before fp32 was fixed
-
-
-def sequence_evaluations(run, tasks: list[str]) -> list[dict]:
-    """A continual run's evaluation after each task i (last_evaluation of run/NN-<task>/)."""
-    return [last_evaluation(Path(run) / f"{i + 1:02d}-{t}") for i, t in enumerate(tasks)]
-
-
-def performance_matrix(evals: list[dict], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """A continual run's performance matrix from its sequence_evaluations (row i: every task scored
-    after training on task i, the paper's metrics) and the same in returns."""
-    return (np.array([[task_score(t, ev["tasks"][t]) for t in tasks] for ev in evals]),
-            np.array([[ev["tasks"][t]["return"] for t in tasks] for ev in evals]))
-
-
-def read_checkpoint(path, device="cpu") -> dict:
-    """A torch checkpoint, tensors and plain containers only (weights_only: no pickle code runs)."""
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise UserError(f"{path}: no such checkpoint")
-    except Exception as e:  # truncated or not a checkpoint; torch raises several kinds
-        raise UserError(f"{path}: unreadable checkpoint ({type(e).__name__}): a truncated or "
-                        "foreign file; make it again with the stage that wrote it")
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process `pid` still runs (its temporary dataset folder may still be written)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:   # alive, owned by another user
-        pass
-    return True
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1239,8 +799,8 @@ def summary_table(out: Path, tasks: list[str]) -> str:
     """A Markdown table of the datasets' statistics (from meta.json), with the paper's random-policy
     return and the score normalized by the paper's constants for DMControl."""
     rows = ["| task | episodes | transitions | return mean | return max | success (last step) | "
-            "success (any step) | noise-free episodes: last / any step, distance to goal at the end "
-            "| paper random return | paper data mean | normalized (paper constants) |",
+            "success (any step) | noise-free episodes: last / any step, distance to goal at the "
+            "end | paper random return | paper data mean | normalized (paper constants) |",
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for t in tasks:
         spec = task_spec(t)
@@ -1280,19 +840,6 @@ def check_args(args) -> None:
             raise UserError(f"{flag} must be in [0, 1], got {value}")
 
 
-def check_writable(out: Path, folders) -> None:
-    """Fail before any collection work where the datasets could not be written: a file in the way
-    of a folder, or no write permission (a read-only folder or file system)."""
-    for folder in folders:
-        existing = next(p for p in (folder, *folder.parents) if p.exists())
-        name = f"--out {out}" if existing == out else f"--out {out}: {existing}"
-        if not existing.is_dir():
-            raise UserError(f"{name} is a file, not a folder")
-        if not os.access(existing, os.W_OK | os.X_OK):
-            raise UserError(f"{name} is not writable (a read-only folder or file system); "
-                            "choose another --out")
-
-
 def make_parser() -> ArgumentParser:
     p = ArgumentParser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter)
     p.add_argument("--suite", help=f"one of {', '.join(SUITES)}, or several joined with '+' "
@@ -1301,12 +848,11 @@ def make_parser() -> ArgumentParser:
                    "(give this or --suite)")
     p.add_argument("--policy", choices=["sac", "scripted", "expert", "random"],
                    help="the collector: SAC's replay buffer (the paper's), Meta-World's scripted "
-                   "experts, the shipped DMControl experts (experts/), or uniform random actions "
-                   "(default: scripted on Meta-World; on DMControl expert, sac at --preset paper)")
+                   "or the shipped DMControl experts, or random actions (default: scripted on "
+                   "Meta-World; on DMControl expert, sac at --preset paper)")
     p.add_argument("--preset", choices=list(SAC_PRESETS), default="small",
-                   help="as in the other stages: data goes to data/<preset>; for sac also the "
-                   "networks and budget: 'paper' (256/1024 wide, 2M/1M steps on Meta-World/"
-                   "DMControl) or 'small' (256 wide, 100K/50K steps)")
+                   help="data goes to data/<preset>; for sac also its networks and budget "
+                   "(SAC_PRESETS: paper 256/1024 wide, 2M/1M steps on Meta-World/DMControl)")
     p.add_argument("--out", help="dataset root: writes OUT/<domain>/<task>/ (default: "
                    "data/<preset>)")
     p.add_argument("--episodes", type=int,
@@ -1322,9 +868,8 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                    help="sac: torch.compile the update (compiles once; faster after)")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True,
-                   help="sac: bf16 matmuls in the hidden layers where the CPU has them natively "
-                        "(AMX, AVX512-BF16; elsewhere fp32). They round otherwise than fp32, so "
-                        "the two collect other data from the same seed")
+                   help="sac: bf16 hidden matmuls where the CPU has them natively (AMX, "
+                   "AVX512-BF16); they round otherwise than fp32: other data from one seed")
     p.add_argument("--noise-start", type=float, default=1.0,
                    help="scripted, expert: random-action rate of the first episode")
     p.add_argument("--noise-end", type=float, default=0.0,
@@ -1339,18 +884,13 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--workers", type=int, default=os.cpu_count(),
                    help="scripted, expert, random: tasks collected at once, one process each "
                    "(default: this machine's cores); the data are the same for any number")
-    p.add_argument("--import", dest="import_path", metavar="PATH",
-                   help="convert the authors' released data at PATH instead of collecting")
-    p.add_argument("--allow-pickle", action="store_true",
-                   help="--import: read .pkl files too (they can run code)")
     p.add_argument("--experts", default=str(EXPERTS), help="expert, --train-experts: the "
                    "folder of the DMControl experts (<task>.pt, <task>.json)")
-    p.add_argument("--train-experts", action="store_true",
-                   help="train a SAC expert per DMControl task until its deterministic return "
-                   "passes the authors' data mean (--steps: at most; default 500K) and write it "
-                   "to experts/<task>.pt instead of collecting")
-    p.add_argument("--check", action="store_true", help="validate every dataset under --out "
-                   "(sha256, shapes, values) and print their table instead of collecting")
+    p.add_argument("--train-experts", action="store_true", help="instead of collecting, train a "
+                   "SAC expert per DMControl task to the authors' data mean (--steps: at most; "
+                   "default 500K) into --experts")
+    p.add_argument("--check", action="store_true", help="instead of collecting, validate every "
+                   "dataset under --out (sha256, shapes, values) and print their table")
     return p
 
 
@@ -1394,18 +934,14 @@ def main(argv=None):
             raise UserError(f"{out}: no datasets found (expected {out}/<domain>/<task>/meta.json)")
         print(summary_table(out, [load_dataset(f).spec.name for f in folders]))
         return
-    if args.import_path:
-        check_writable(out, [out])
-        import_datasets(args.import_path, out, args.allow_pickle)
-        return
     tasks = resolve_tasks(args.suite, args.tasks)
     if args.train_experts:
         for task in tasks:
             if (Path(args.experts) / f"{task}.json").exists():
                 print(f"{task}: expert exists, skipped", file=sys.stderr)
                 continue
-            r = train_expert(task, args.seed, args.steps or 500_000, root=Path(args.experts),
-                             compile=args.compile)
+            r = ship_expert(task, args.seed, args.steps or 500_000, Path(args.experts),
+                            compile=args.compile)
             print(f"{task}: {r['steps']} steps, {r['cpu_s'] / 60:.0f} CPU-min, return "
                   f"{r['return_mean']:.0f} (authors' data mean {r['paper_data_mean']:.0f}, "
                   f"random {r['paper_random']:.0f})", flush=True)
@@ -1423,7 +959,7 @@ def main(argv=None):
             raise UserError(f"--policy {wrong} has no experts for {', '.join(bad)}; use {hint}")
     for t in tasks:   # a missing or torn expert file: before any work
         if policy_of(t) == "expert":
-            Expert(t, Path(args.experts))
+            load_expert(t, Path(args.experts))
     check_writable(out, sorted({out / domain_of(t) for t in tasks}))
     for d in out.glob("*/.*.tmp-*"):   # leftovers of killed runs; a live collector's are kept
         pid = d.name.rsplit("-", 1)[1]

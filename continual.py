@@ -35,8 +35,9 @@ import torch.nn as nn
 import collect
 import finetune
 import model as M
+import plumbing
 import pretrain
-from pretrain import flag
+from plumbing import flag
 
 METHODS = ["l2m", "l2m-oracle", "l2p-pt", "l2p-pret", "l2p-pv2", "ewc", "l2", "ft", "ft-head",
            "ft-last+head"]
@@ -55,8 +56,6 @@ class ContinualConfig(finetune.AdaptConfig):
     query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the "
                                          "output of the first, middle or last block")
     query_history: int = flag(5, "timesteps of the context the query averages over", low=1)
-    query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
-                                      "authors'; --no-query-timestep: the states alone)")
     modulator: str = flag("lora", "L2M's modulators: lora, or ia3 "
                                   "(appendix 'Alternative Modulators')")
     ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 "
@@ -66,17 +65,21 @@ class ContinualConfig(finetune.AdaptConfig):
     fisher_batch_size: int = flag(256, "sequences per Fisher minibatch (the authors': the paper's "
                                        "batch, 256; the Fisher's scale, and so lambda's, depends "
                                        "on it)", low=1)
-    fisher_penalty: bool = flag(True, "EWC's Fisher from the gradient of the loss with the "
-                                      "previous task's penalty in it, as the authors' "
-                                      "(--no-fisher-penalty: the action loss alone)")
-    reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
-                                        "the sequence, reset_optim_on_switch=False: its moments "
-                                        "carry over a task switch)")
     identity_keys: int = flag(0, "L2M: extra keys meaning 'no modulation', trained on the "
                                  "pre-training data first "
                                  "(section 3.3's task-agnostic retention: 100)", low=0)
     identity_steps: int | None = flag(None, "updates training the identity keys (default: --steps)",
                                       low=1)
+    # ablations: probes beside the paper's method, off at every preset
+    query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
+                                      "authors'; --no-query-timestep: the states alone)",
+                                ablation=True)
+    fisher_penalty: bool = flag(True, "EWC's Fisher from the gradient of the loss with the "
+                                      "previous task's penalty in it, as the authors' "
+                                      "(--no-fisher-penalty: the action loss alone)", ablation=True)
+    reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
+                                        "the sequence, reset_optim_on_switch=False: its moments "
+                                        "carry over a task switch)", ablation=True)
 
 
 PRESETS = {
@@ -148,6 +151,32 @@ class EWC(nn.Module):
         self.active.fill_(1.0)
 
 
+def sequence_evaluations(run, tasks: list[str]) -> list[dict]:
+    """A continual run's evaluation after each task i (last_evaluation of run/NN-<task>/)."""
+    return [pretrain.last_evaluation(Path(run) / f"{i + 1:02d}-{t}") for i, t in enumerate(tasks)]
+
+
+def performance_matrix(evals: list[dict], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A continual run's performance matrix from its sequence_evaluations (row i: every task scored
+    after training on task i, the paper's metrics) and the same in returns."""
+    return (np.array([[pretrain.task_score(t, ev["tasks"][t]) for t in tasks] for ev in evals]),
+            np.array([[ev["tasks"][t]["return"] for t in tasks] for ev in evals]))
+
+
+def own_keys(trained: dict | None, acting: dict | None) -> float | None:
+    """A pool's routing: the share of a task's acting steps on the keys it selected while training
+    (key -> share dicts, pretrain.key_shares); None without keys (L2M-oracle routes by task)."""
+    if not (acting and trained):
+        return None
+    return sum(v for k, v in acting.items() if k in trained)
+
+
+def own_keys_matrix(evals: list[dict], trained: list[dict], tasks: list[str]) -> list[list]:
+    """own_keys after each task i (row) for every task j learned by then (column; None after)."""
+    return [[own_keys(trained[j], ev["tasks"][t].get("keys")) if j <= i else None
+             for j, t in enumerate(tasks)] for i, ev in enumerate(evals)]
+
+
 def forgetting(matrix: np.ndarray) -> np.ndarray:
     """Per task j: its performance right after its own training (row j) minus at the end
     (last row)."""
@@ -178,7 +207,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
                                         kind=cfg.modulator, rank=cfg.lora_rank, oracle=oracle,
                                         n_identity=identity, **query)
     except ValueError as e:
-        raise collect.UserError(f"--query-token / --query-layer / --modulator: {e}")
+        raise plumbing.UserError(f"--query-token / --query-layer / --modulator: {e}")
     return net.peft
 
 
@@ -192,82 +221,113 @@ def save_state(net, optimizer, sub: Path) -> None:
     """The state a task leaves to the next: the model with its pool or anchor (state.pt), and the
     sequence's optimizer (optimizer.pt)."""
     if optimizer is not None:
-        collect.atomic_write(sub / "optimizer.pt",
-                             lambda tmp: torch.save(optimizer.state_dict(), tmp))
-    collect.atomic_write(sub / "state.pt", lambda tmp: torch.save(net.state_dict(), tmp))
+        plumbing.atomic_write(sub / "optimizer.pt",
+                              lambda tmp: torch.save(optimizer.state_dict(), tmp))
+    plumbing.atomic_write(sub / "state.pt", lambda tmp: torch.save(net.state_dict(), tmp))
 
 
-def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
-        eval_pretrain: bool = False, changed: dict | None = None,
-        preset: str | None = None) -> dict:
-    """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's
-    dict. A finished run of the same settings is returned as it is; a killed one resumes."""
-    t0 = time.time()
-    s = setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, preset)
-    if s.finished is not None:
-        return s.finished
-    net, learner, results = s.net, s.learner, {"method": method, "tasks": tasks, "lr": s.lr}
-    if eval_pretrain:   # the base model on its own tasks, before any fine-tuning
-        results["pretrain_before"] = pretrain_before(net, s, cfg, out)["aggregate"]
-    if s.identity:      # task-agnostic retention (section 3.3): identity keys first
-        train_identity_keys(net, learner, s, cfg, out / "00-identity-keys")
-    # The continual loop (section 2.2): train on task i, evaluate every task of the sequence (row i
-    # of the performance matrix), end the task (the pool's counts, EWC's Fisher), keep the state.
-    # One AdamW for the whole sequence, as the authors' (reset_optim_on_switch=False): its moments
-    # carry over each switch and keep moving the last task's parameters for a while.
-    loop = finetune.loop_config(cfg, s.lr, cfg.steps)
-    optimizer = None if cfg.reset_optimizer else net.to(s.device).configure_optimizer(
-        loop.weight_decay, loop.lr, (loop.beta1, loop.beta2))
-    t_seq, trained = time.time(), 0
-    for i, task in enumerate(tasks):
-        sub = out / f"{i + 1:02d}-{task}"
-        if not (sub / "done.json").exists():
-            pretrain.train(net, learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
-                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
-                           optimizer=optimizer)
-            keys = end_task(learner, net, s.datasets[task], cfg, s.device, seed=cfg.seed * 1000 + i)
-            save_state(net, optimizer, sub)
-            # the task ended: its marker, with the keys it selected while training
-            collect.write_json(sub / "done.json", {"task": task, **keys})
-            trained += 1
-        elif i + 1 == len(tasks) or not (out / f"{i + 2:02d}-{tasks[i + 1]}").joinpath(
-                "done.json").exists():
-            # the last finished task: model, pool, anchor and optimizer continue from here
-            load_state(net, optimizer, sub)
-        ev = collect.last_evaluation(sub)["tasks"]   # row i of the performance matrix
-        row = [collect.task_score(t, ev[t]) for t in tasks]
-        left = len(tasks) - i - 1
-        eta = (time.time() - t_seq) / trained * left if trained and left else None
-        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in row)
-              + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
-              file=sys.stderr)
-    # The paper's metrics: the final average and forgetting; the pre-training tasks after
-    evals = collect.sequence_evaluations(out, tasks)
-    m, last = collect.performance_matrix(evals, tasks)[0], evals[-1]
-    results.update(matrix=m.tolist(), final=float(m[-1].mean()),
-                   forgetting=dict(zip(tasks, forgetting(m).tolist())),
-                   mean_forgetting=float(forgetting(m).mean()),
-                   mean_return=last["aggregate"]["mean_return"], trainable_params=s.trainable,
-                   trainable_fraction=s.trainable / s.total)
-    # a pool's keys per task (key -> share): while training on it, and acting after the last task
-    keys = {t: {"trained": collect.read_json(out / f"{i + 1:02d}-{t}" / "done.json").get(
-                    "keys_trained", {}), "acting": last["tasks"][t].get("keys", {})}
-            for i, t in enumerate(tasks)}
-    if any(k["trained"] or k["acting"] for k in keys.values()):
-        results["keys"] = keys
-        for t, k in keys.items():
-            print(f"keys of {t}: training {collect.top_keys(k['trained']) or '-'}; "
-                  f"acting {collect.top_keys(k['acting'])}", file=sys.stderr)
-    if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
-        ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
-                               cfg.seed + 20_000, s.device,
-                               method=None if method == "l2m-oracle" else learner,
-                               label="pre-training tasks, after")
-        results["pretrain_after"] = ev["aggregate"]
-        collect.write_json(out / "pretrain_after.json", ev)
-    results["wall_s"] = round(time.time() - t0, 1)
-    collect.write_json(out / "results.json", results)
-    return results
+def load_state(net, optimizer, sub: Path) -> None:
+    files = ["state.pt"] + (["optimizer.pt"] if optimizer is not None else [])
+    missing = [f for f in files if not (sub / f).exists()]
+    if missing:
+        raise plumbing.UserError(f"{sub}: done.json without {' and '.join(missing)} (a run copied "
+                                 f"without its .pt files) cannot continue; remove {sub.parent} to "
+                                 "rerun it")
+    net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
+    if optimizer is not None:
+        optimizer.load_state_dict(torch.load(sub / "optimizer.pt", weights_only=True))
+
+
+def task_folder(out: Path, i: int, task: str) -> Path:
+    return out / f"{i + 1:02d}-{task}"
+
+
+def resume_point(net, optimizer, out: Path, tasks: list[str]) -> int:
+    """How many tasks a killed run has finished (done.json); the last one's state is loaded, so
+    model, pool, anchor and optimizer continue from there."""
+    done = 0
+    while done < len(tasks) and (task_folder(out, done, tasks[done]) / "done.json").exists():
+        done += 1
+    if done:
+        load_state(net, optimizer, task_folder(out, done - 1, tasks[done - 1]))
+    return done
+
+
+class Setup(NamedTuple):
+    datasets: dict         # task -> its dataset, for every task of the sequence
+    net: M.MDDT            # the base model, the method attached
+    learner: object        # the method for pretrain.train (None for ft, ft-head, ft-last+head)
+    lr: float              # the learning rate the run trains with
+    pre_data: dict         # the pre-training tasks' datasets (--eval-pretrain, identity keys)
+    device: str
+
+
+def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed,
+          preset) -> tuple[Setup, dict | None]:
+    """The inputs (datasets, base model, pre-training data if needed), the run's identity (reuse a
+    finished run of it, continue a killed one, refuse any other), the method attached; -> them and
+    the results.json of the same finished run (else None)."""
+    datasets = pretrain.load_datasets(tasks, data, preset=preset)
+    net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
+    for t in tasks:
+        finetune.check_task_fits(net, t)
+    identity = cfg.identity_keys if method == "l2m" else 0
+    pre_tasks = (plumbing.read_checkpoint(pretrained)["config"]["tasks"]
+                 if eval_pretrain or identity else [])
+    pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
+    lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
+    record = {"stage": "continual", "method": method, "tasks": tasks,
+              "settings": dataclasses.asdict(cfg), "changed": changed or {},
+              "pretrained": {"path": str(pretrained), "sha256": plumbing.sha256(pretrained)},
+              "data": finetune.data_fingerprint({**datasets, **(pre_data if identity else {})})}
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    bf16 = cfg.bf16 and plumbing.bf16_available(torch.device(device))
+    if finetune.check_run_folder(out, record):
+        done = plumbing.read_json(out / "results.json")
+        if not eval_pretrain or "pretrain_after" in done:
+            print(f"{method}: complete in {out}, skipped", file=sys.stderr)
+            return Setup(datasets, net, None, lr, pre_data, device), done
+    torch.manual_seed(cfg.seed)   # the pool's keys and modulators: the same seed, the same run
+    learner = prepare(method, net, cfg, tasks, identity)
+    out.mkdir(parents=True, exist_ok=True)
+    # "bf16": what the run trains in (the flag asks; without AMX a CPU runs fp32; it acts in
+    # fp32); "lr": the learning rate it trains with (the method's default x --lr-scale, or --lr)
+    plumbing.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
+                                              "bf16": bf16, "lr": lr,
+                                              "model": dataclasses.asdict(net.cfg)})
+    trainable, total = M.trainable_params(net)
+    print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters "
+          f"train, lr {lr:g} -> {out}", file=sys.stderr)
+    return Setup(datasets, net, learner, lr, pre_data, device), None
+
+
+def evaluate_pretraining(s: Setup, cfg: ContinualConfig, method, label: str) -> dict:
+    """The pre-training tasks scored by the model (with `method`'s modulation, if any)."""
+    return pretrain.evaluate(s.net.to(s.device), list(s.pre_data), s.pre_data, cfg.eval_episodes,
+                             cfg.seed + 20_000, s.device, method=method, label=label)
+
+
+def pretrain_before(s: Setup, cfg: ContinualConfig, out: Path, pretrained: str) -> dict:
+    """The base model on its own pre-training tasks: the same for every method, so it is scored
+    once per checkpoint and setting, beside the methods' folders."""
+    key = dict(pretrained_sha256=plumbing.sha256(pretrained), episodes=cfg.eval_episodes,
+               seed=cfg.seed, acting_dtype="float32")
+    path = out.parent / "pretrain_before.json"
+    if not path.exists() or plumbing.read_json(path).get("key") != key:
+        ev = evaluate_pretraining(s, cfg, None, "pre-training tasks, before")
+        plumbing.write_json(path, dict(ev, key=key))
+    return plumbing.read_json(path)
+
+
+def train_identity_keys(s: Setup, cfg: ContinualConfig, sub: Path) -> None:
+    """The identity keys learn where the pre-training states lie (only the key loss reaches
+    them)."""
+    if not (sub / "state.pt").exists():
+        loop = finetune.loop_config(cfg, s.lr, cfg.identity_steps or cfg.steps, evaluate=False)
+        pretrain.train(s.net, identity_keys_only(s.learner), s.pre_data, loop, sub,
+                       resume=(sub / "ckpt.pt").exists())
+        save_state(s.net, None, sub)
+    s.net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
 
 
 def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> dict:
@@ -278,7 +338,7 @@ def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> 
     if hasattr(learner, "freeze_counts"):
         if getattr(learner, "keys", None) is not None:   # L2M-oracle has no keys to select
             n = (learner.counts - learner.frozen)[~learner.identity]   # this task's selections
-            keys = {"keys_trained": collect.key_shares(n.cpu().numpy())}
+            keys = {"keys_trained": pretrain.key_shares(n.cpu().numpy())}
         learner.freeze_counts()
     if isinstance(learner, EWC):
         learner.consolidate(net, dataset, cfg.fisher_batches, cfg.fisher_batch_size, device,
@@ -286,102 +346,92 @@ def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> 
     return keys
 
 
-class Setup(NamedTuple):
-    datasets: dict
-    net: M.MDDT
-    learner: object        # the method for pretrain.train (None for ft, ft-head, ft-last+head)
-    lr: float              # the learning rate the run trains with
-    identity: int          # identity keys (L2M with --identity-keys)
-    pre_tasks: list
-    pre_data: dict
-    record: dict
-    device: str
-    trainable: int
-    total: int
-    finished: dict | None  # results.json of the same finished run, else None
+def sequence_results(method: str, s: Setup, cfg: ContinualConfig, out: Path, tasks: list[str],
+                     eval_pretrain: bool) -> dict:
+    """The paper's metrics of a finished sequence: the performance matrix, the final average,
+    forgetting; a pool's keys per task; with eval_pretrain the pre-training tasks after."""
+    evals = sequence_evaluations(out, tasks)
+    m, last = performance_matrix(evals, tasks)[0], evals[-1]
+    trainable, total = M.trainable_params(s.net)
+    results = {"method": method, "tasks": tasks, "lr": s.lr, "matrix": m.tolist(),
+               "final": float(m[-1].mean()), "forgetting": dict(zip(tasks, forgetting(m).tolist())),
+               "mean_forgetting": float(forgetting(m).mean()),
+               "mean_return": last["aggregate"]["mean_return"], "trainable_params": trainable,
+               "trainable_fraction": trainable / total}
+    # a pool's keys per task (key -> share): while training on it, and acting after the last task
+    trained = [plumbing.read_json(task_folder(out, i, t) / "done.json").get("keys_trained", {})
+               for i, t in enumerate(tasks)]
+    keys = {t: {"trained": k, "acting": last["tasks"][t].get("keys", {})}
+            for t, k in zip(tasks, trained)}
+    if any(k["trained"] or k["acting"] for k in keys.values()):
+        results["keys"] = keys
+        results["own_keys"] = own_keys_matrix(evals, trained, tasks)   # row i: after task i
+        for t, k in keys.items():
+            share = own_keys(k["trained"], k["acting"])
+            print(f"keys of {t}: training {pretrain.top_keys(k['trained']) or '-'}; acting "
+                  f"{pretrain.top_keys(k['acting'])}"
+                  + ("" if share is None else f"; {share:.2f} of its steps on its keys"),
+                  file=sys.stderr)
+    if eval_pretrain:   # L2M-oracle has no modulator for these tasks: the base model scores them
+        ev = evaluate_pretraining(s, cfg, None if method == "l2m-oracle" else s.learner,
+                                  "pre-training tasks, after")
+        results["pretrain_after"] = ev["aggregate"]
+        plumbing.write_json(out / "pretrain_after.json", ev)
+    return results
 
 
-def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, preset) -> Setup:
-    """The inputs (datasets, base model, pre-training data if needed), the run's identity (reuse a
-    finished run of it, continue a killed one, refuse any other), the method attached."""
-    datasets = pretrain.load_datasets(tasks, data, preset=preset)
-    net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
-    for t in tasks:
-        finetune.check_task_fits(net, t)
-    identity = cfg.identity_keys if method == "l2m" else 0
-    pre_tasks = (collect.read_checkpoint(pretrained)["config"]["tasks"]
-                 if eval_pretrain or identity else [])
-    pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
-    lr = cfg.lr or finetune.default_lr(method, tasks) * cfg.lr_scale
-    record = {"stage": "continual", "method": method, "tasks": tasks,
-              "settings": dataclasses.asdict(cfg), "changed": changed or {},
-              "pretrained": {"path": str(pretrained), "sha256": collect.sha256(pretrained)},
-              "data": finetune.data_fingerprint({**datasets, **(pre_data if identity else {})})}
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    bf16 = cfg.bf16 and collect.bf16_available(torch.device(device))
-    finished = None
-    if finetune.check_run_folder(out, record):
-        done = collect.read_json(out / "results.json")
-        if not eval_pretrain or "pretrain_after" in done:
-            print(f"{method}: complete in {out}, skipped", file=sys.stderr)
-            finished = done
-    learner, trainable, total = None, 0, 0
-    if finished is None:
-        torch.manual_seed(cfg.seed)   # the pool's keys and modulators: the same seed, the same run
-        learner = prepare(method, net, cfg, tasks, identity)
-        out.mkdir(parents=True, exist_ok=True)
-        # "bf16": what the run trains in (the flag asks; without AMX a CPU runs fp32; it acts in
-        # fp32); "lr": the learning rate it trains with (the method's default x --lr-scale, or --lr)
-        collect.write_json(out / "config.json", {**record, "eval_pretrain": eval_pretrain,
-                                                 "bf16": bf16, "lr": lr,
-                                                 "model": dataclasses.asdict(net.cfg)})
-        trainable, total = M.trainable_params(net)
-        print(f"continual {method} on {len(tasks)} tasks: {trainable:,} of {total:,} parameters "
-              f"train, lr {lr:g} -> {out}", file=sys.stderr)
-    return Setup(datasets, net, learner, lr, identity, pre_tasks, pre_data, record, device,
-                 trainable, total, finished)
-
-
-def pretrain_before(net, s: Setup, cfg: ContinualConfig, out: Path) -> dict:
-    """The base model on its own pre-training tasks: the same for every method, so it is scored
-    once per checkpoint and setting, beside the methods' folders."""
-    key = dict(pretrained_sha256=s.record["pretrained"]["sha256"], episodes=cfg.eval_episodes,
-               seed=cfg.seed, acting_dtype="float32")
-    path = out.parent / "pretrain_before.json"
-    if not path.exists() or collect.read_json(path).get("key") != key:
-        ev = pretrain.evaluate(net.to(s.device), s.pre_tasks, s.pre_data, cfg.eval_episodes,
-                               cfg.seed + 20_000, s.device,
-                               label="pre-training tasks, before")
-        collect.write_json(path, dict(ev, key=key))
-    return collect.read_json(path)
-
-
-def train_identity_keys(net, learner, s: Setup, cfg: ContinualConfig, sub: Path) -> None:
-    """The identity keys learn where the pre-training states lie (only the key loss reaches
-    them)."""
-    if not (sub / "state.pt").exists():
-        loop = finetune.loop_config(cfg, s.lr, cfg.identity_steps or cfg.steps, evaluate=False)
-        pretrain.train(net, identity_keys_only(learner), s.pre_data, loop, sub,
-                       resume=(sub / "ckpt.pt").exists())
-        save_state(net, None, sub)
-    net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-
-
-def load_state(net, optimizer, sub: Path) -> None:
-    files = ["state.pt"] + (["optimizer.pt"] if optimizer is not None else [])
-    missing = [f for f in files if not (sub / f).exists()]
-    if missing:
-        raise collect.UserError(f"{sub}: done.json without {' and '.join(missing)} (a run copied "
-                                f"without its .pt files) cannot continue; remove {sub.parent} to "
-                                "rerun it")
-    net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
-    if optimizer is not None:
-        optimizer.load_state_dict(torch.load(sub / "optimizer.pt", weights_only=True))
+def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, data: str, out: Path,
+        eval_pretrain: bool = False, changed: dict | None = None,
+        preset: str | None = None) -> dict:
+    """Learn `tasks` one after another with `method` in the run folder `out`; -> results.json's
+    dict. A finished run of the same settings is returned as it is; a killed one resumes."""
+    t0 = time.time()
+    s, finished = setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed, preset)
+    if finished is not None:
+        return finished
+    before = pretrain_before(s, cfg, out, pretrained)["aggregate"] if eval_pretrain else None
+    if method == "l2m" and cfg.identity_keys:   # task-agnostic retention (section 3.3)
+        train_identity_keys(s, cfg, out / "00-identity-keys")
+    # One AdamW for the whole sequence, as the authors' (reset_optim_on_switch=False): its moments
+    # carry over each switch and keep moving the last task's parameters for a while.
+    loop = finetune.loop_config(cfg, s.lr, cfg.steps)
+    optimizer = None if cfg.reset_optimizer else s.net.to(s.device).configure_optimizer(
+        loop.weight_decay, loop.lr, (loop.beta1, loop.beta2))
+    done, t_seq = resume_point(s.net, optimizer, out, tasks), time.time()
+    # The continual loop (section 2.2)
+    for i, task in enumerate(tasks):
+        sub = task_folder(out, i, task)
+        if i >= done:
+            # 1) train on task i; its final evaluation scores every task: row i of the matrix
+            pretrain.train(s.net, s.learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
+                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
+                           optimizer=optimizer)
+            # 2) end the task (the pool's counts, EWC's Fisher) and keep what the next one starts
+            #    from, with a marker holding the keys the task selected while training
+            keys = end_task(s.learner, s.net, s.datasets[task], cfg, s.device, cfg.seed * 1000 + i)
+            save_state(s.net, optimizer, sub)
+            plumbing.write_json(sub / "done.json", {"task": task, **keys})
+        # 3) row i of the performance matrix, and the time the rest of the sequence takes
+        ev = pretrain.last_evaluation(sub)["tasks"]
+        row = [pretrain.task_score(t, ev[t]) for t in tasks]
+        trained_keys = plumbing.read_json(sub / "done.json").get("keys_trained")
+        own = own_keys(trained_keys, ev[task].get("keys"))   # a pool's routing of task i
+        trained, left = i + 1 - done, len(tasks) - i - 1   # tasks trained by this process, to go
+        eta = (time.time() - t_seq) / trained * left if trained > 0 and left else None
+        print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in row)
+              + (f"; {own:.2f} of its acting steps on its keys" if own is not None else "")
+              + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
+              file=sys.stderr)
+    results = sequence_results(method, s, cfg, out, tasks, eval_pretrain)
+    results = {**results, **({"pretrain_before": before} if eval_pretrain else {}),
+               "wall_s": round(time.time() - t0, 1)}
+    plumbing.write_json(out / "results.json", results)
+    return results
 
 
 def main(argv=None):
-    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=collect.HelpFormatter)
+    p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=plumbing.HelpFormatter)
     p.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}, or 'all'")
     p.add_argument("--suite", help="a task sequence: cw10 or dmc6 (their fixed orders), or joined "
                    "with '+' (default dmc6 when --tasks is not given)")
@@ -389,7 +439,7 @@ def main(argv=None):
     finetune.add_stage_flags(p, PRESETS, "continual")  # runs go to OUT/<suite>/<method>/
     p.add_argument("--eval-pretrain", action="store_true",
                    help="also score the pre-training tasks before and after (retention)")
-    pretrain.add_config_flags(p, ContinualConfig, PRESETS,
+    plumbing.add_config_flags(p, ContinualConfig, PRESETS,
                               types={"lr": float, "pool_size": int, "identity_steps": int,
                                      "dropout": float, "history_drop": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
@@ -397,17 +447,17 @@ def main(argv=None):
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
     if any(m not in METHODS for m in methods):
-        raise collect.UserError(f"unknown method {args.method!r}; valid methods: "
-                                f"{', '.join(METHODS)}, all")
+        raise plumbing.UserError(f"unknown method {args.method!r}; valid methods: "
+                                 f"{', '.join(METHODS)}, all")
     if not args.suite and not args.tasks:
         args.suite = "dmc6"
     tasks = collect.resolve_tasks(args.suite, args.tasks)
-    cfg = pretrain.make_config(ContinualConfig, args, PRESETS[args.preset])
+    cfg = plumbing.make_config(ContinualConfig, args, PRESETS[args.preset])
     if cfg.identity_keys and "l2m" not in methods:
-        raise collect.UserError("--identity-keys are L2M's (section 3.3): "
-                                "use them with --method l2m")
+        raise plumbing.UserError("--identity-keys are L2M's (section 3.3): "
+                                 "use them with --method l2m")
     pretrained, data, root = finetune.stage_paths(args, "continual")
-    changed = pretrain.changed_fields(cfg, PRESETS[args.preset])
+    changed = plumbing.changed_fields(cfg, PRESETS[args.preset])
     name = args.suite or "+".join(tasks)
     for m in methods:
         folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")
@@ -419,4 +469,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    collect.run_main(main)
+    plumbing.run_main(main)

@@ -31,8 +31,9 @@ import torch
 
 import collect
 import model as M
+import plumbing
 import pretrain
-from pretrain import flag
+from plumbing import flag
 
 SINGLE = ["ft", "ft-head", "ft-last+head", "adapters", "lora", "ia3", "prompt-tuning",
           "prefix-tuning", "p-tuning-v2"]
@@ -55,7 +56,7 @@ class AdaptConfig:
     batch_size: int = flag(256, "sequences per update (the paper's continual batch size; its "
                                 "single-task one is not stated)", low=1)
     lr: float | None = flag(None, "learning rate (default: the appendix's for the method, see "
-                                  "finetune.default_lr; times --lr-scale)", low=0.0)
+                                  "default_lr; times --lr-scale)", low=0.0)
     lr_scale: float = flag(1.0, "multiplies the default learning rates (not in the paper: the "
                                 "small preset's few updates need a larger step)", low=0.0)
     lr_schedule: str = flag("constant", "'constant': the authors' (no warm-up, no decay); "
@@ -79,23 +80,25 @@ class AdaptConfig:
 @dataclass
 class FinetuneConfig(AdaptConfig):
     """Single-task fine-tuning's settings beside the shared ones."""
-    lora_targets: str = flag("q,v,fc", "what LoRA modulates: q, k, v, proj, mlp_proj (those "
-                                       "layers' weights), fc (the MLP's activation: mlp.fc's "
-                                       "output, 4d -> 4d, as the authors), fc_weight (mlp.fc's "
-                                       "weight, d -> 4d). Section 2.2: query, value and the MLP")
     prompt_length: int = flag(25, "tokens of prompt- and prefix-tuning's prompt", low=1)
     prompt_dropout: float = flag(0.2, "dropout on the prompt and prefix tokens", low=0.0)
     adapter_reduction: int = flag(16, "adapters' bottleneck is d / this", low=1)
+    # ablations: probes beside the paper's method, off at every preset
+    lora_targets: str = flag("q,v,fc", "what LoRA modulates: q, k, v, proj, mlp_proj (those "
+                                       "layers' weights), fc (the MLP's activation: mlp.fc's "
+                                       "output, 4d -> 4d, as the authors), fc_weight (mlp.fc's "
+                                       "weight, d -> 4d). Section 2.2: query, value and the MLP",
+                             ablation=True)
     state_stats: str = flag("base", "'base': states standardised by the pre-training data's "
                                     "statistics, as the base model learned them; 'task': by the "
-                                    "fine-tuning data's (not in the paper: under the base's scale "
-                                    "one task's object and goal positions span ~0.1 of a unit)")
+                                    "fine-tuning data's (one task's positions span a small part "
+                                    "of the base's scale)", ablation=True)
 
 
 PRESETS = {
     "tiny": dict(steps=100, batch_size=32, eval_every=0, eval_episodes=1),
     # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256): 10x its learning rates,
-    # decayed to 0 so that a short run ends on a settled iterate (results/README, "The imitable hold")
+    # decayed to 0 so that a short run ends on a settled iterate
     "small": dict(steps=2000, batch_size=64, eval_every=1000, eval_episodes=10, lr_scale=10.0,
                   lr_schedule="cosine"),
     "paper": dict(),
@@ -104,6 +107,11 @@ MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-
 
 
 LR_SCHEDULES = ("constant", "cosine")
+
+
+# Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
+# the value every run made before them trained with: a config.json without one ran with this.
+SETTINGS_ADDED = {"lr_schedule": "constant", "state_stats": "base"}
 
 
 def default_lr(method: str, tasks: list[str] = ()) -> float:
@@ -140,13 +148,13 @@ def check_run_folder(out: Path, record: dict) -> bool:
     one line naming what differs, never silently returned or overwritten."""
     if not (out / "config.json").exists():
         if (out / "ckpt.pt").exists():
-            raise collect.UserError(f"{out} holds a run without config.json (an older version's): "
-                                    "remove that folder, or pass another --out")
+            raise plumbing.UserError(f"{out} holds a run without config.json (an older version's): "
+                                     "remove that folder, or pass another --out")
         return False
-    old = collect.read_json(out / "config.json")
+    old = plumbing.read_json(out / "config.json")
     diffs = [f"{k} {old.get(k)} there, {record[k]} here" for k in ("stage", "method", "tasks")
              if old.get(k) != record[k]]
-    settings = {**collect.SETTINGS_ADDED, **old.get("settings", {})}
+    settings = {**SETTINGS_ADDED, **old.get("settings", {})}
     shown = lambda v: "default" if v is None else v
     diffs += [f"--{k.replace('_', '-')} {shown(settings.get(k))} there, {shown(v)} here"
               for k, v in record["settings"].items() if settings.get(k) != v]
@@ -156,8 +164,8 @@ def check_run_folder(out: Path, record: dict) -> bool:
     if old.get("data") != record["data"]:
         diffs.append("--data: other datasets there")
     if diffs:
-        raise collect.UserError(f"{out} holds another run ({'; '.join(diffs)}); pass another --out "
-                                "to keep both, or remove that folder to replace it")
+        raise plumbing.UserError(f"{out} holds another run ({'; '.join(diffs)}); pass another "
+                                 "--out to keep both, or remove that folder to replace it")
     return (out / "results.json").exists()
 
 
@@ -175,7 +183,7 @@ def check_task_fits(model, task: str, what: str = "the pre-trained model") -> No
         problems.append(f"its episodes last {spec.max_steps} steps, "
                         f"the model embeds {cfg.max_timestep}")
     if problems:
-        raise collect.UserError(f"{task} lies outside {what}'s spaces: {'; '.join(problems)}")
+        raise plumbing.UserError(f"{task} lies outside {what}'s spaces: {'; '.join(problems)}")
 
 
 def freeze(method: str, net: M.MDDT) -> None:
@@ -204,7 +212,7 @@ def prepare(method: str, net: M.MDDT, cfg: FinetuneConfig):
     try:
         net.peft = M.METHODS[method](net.cfg, **options)
     except ValueError as e:
-        raise collect.UserError(str(e))
+        raise plumbing.UserError(str(e))
     return net.peft
 
 
@@ -215,22 +223,22 @@ def trainable_state(net) -> dict:
 def load_finetuned(path, pretrained=None, device="cpu") -> M.MDDT:
     """A fine-tuned model: the pre-trained checkpoint it names (or `pretrained`) plus what trained.
     Refuses a base whose sha256 differs from the one it was trained on."""
-    ft = collect.read_checkpoint(path, device)
+    ft = plumbing.read_checkpoint(path, device)
     if ft.get("stage") != "finetune":
-        raise collect.UserError(f"{path}: not a finetuned.pt of finetune.py")
+        raise plumbing.UserError(f"{path}: not a finetuned.pt of finetune.py")
     base, sha = pretrained or ft["pretrained"]["path"], ft["pretrained"]["sha256"]
     if sha is not None:  # None: ft-mt-scratch has no base
-        if not Path(base).exists() or collect.sha256(base) != sha:
-            raise collect.UserError(f"{path} was fine-tuned from a checkpoint with sha256 "
-                                    f"{sha[:12]}..., not {base}; pass that checkpoint")
+        if not Path(base).exists() or plumbing.sha256(base) != sha:
+            raise plumbing.UserError(f"{path} was fine-tuned from a checkpoint with sha256 "
+                                     f"{sha[:12]}..., not {base}; pass that checkpoint")
         net = pretrain.load_pretrained(base, device)
     else:
         net = M.MDDT(M.Config(**ft["model"])).to(device)
     prepare(ft["method"], net, FinetuneConfig(**ft["settings"]))
     missing = set(trainable_state(net)) ^ set(ft["trainable"])
     if missing:
-        raise collect.UserError(f"{path}: parameters {sorted(missing)[:3]} do not match method "
-                                f"{ft['method']}")
+        raise plumbing.UserError(f"{path}: parameters {sorted(missing)[:3]} do not match method "
+                                 f"{ft['method']}")
     net.load_state_dict(ft["trainable"], strict=False)
     if "state_norm" in ft:  # (older files: the base's scale, which they trained with)
         net.set_state_norm(*ft["state_norm"])
@@ -245,7 +253,7 @@ def base_model(method: str, pretrained: str, datasets: dict,
     net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
     standardises = not torch.all(net.state_std == 1)
     scratch = method == "ft-mt-scratch"
-    net, sha = (M.MDDT(net.cfg), None) if scratch else (net, collect.sha256(pretrained))
+    net, sha = (M.MDDT(net.cfg), None) if scratch else (net, plumbing.sha256(pretrained))
     if standardises and (sha is None or cfg.state_stats == "task"):
         net.set_state_norm(*pretrain.state_stats(list(datasets.values())))
     return net, sha
@@ -271,7 +279,7 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
               "data": data_fingerprint(datasets)}
     if check_run_folder(out, record):
         print(f"{method} {','.join(tasks)}: complete in {out}, skipped", file=sys.stderr)
-        return collect.read_json(out / "results.json")
+        return plumbing.read_json(out / "results.json")
     # 3) train, then what finished: the trained parameters, results.json last
     # (it marks the run done)
     trainable, total = M.trainable_params(net)
@@ -287,11 +295,11 @@ def run(method: str, tasks: list[str], cfg: FinetuneConfig, pretrained: str, dat
              "state_norm": (net.state_mean.cpu(), net.state_std.cpu()),  # a buffer: not trained
              "model": dataclasses.asdict(net.cfg), "settings": record["settings"], "tasks": tasks,
              "pretrained": record["pretrained"]}
-    collect.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
-    # (the evaluation itself is in metrics.jsonl: collect.last_evaluation)
+    plumbing.atomic_write(out / "finetuned.pt", lambda tmp: torch.save(state, tmp))
+    # (the evaluation itself is in metrics.jsonl: pretrain.last_evaluation)
     results = dict(method=method, step=ev["step"] if ev else None, trainable_params=trainable,
                    trainable_fraction=trainable / total, wall_s=round(time.time() - t0, 1))
-    collect.write_json(out / "results.json", results)
+    plumbing.write_json(out / "results.json", results)
     return results
 
 
@@ -310,7 +318,7 @@ def add_stage_flags(p, presets: dict, stage: str) -> None:
     p.add_argument("--pretrained", help="the pre-trained checkpoint (default: runs/<preset>/"
                    "pretrain/ckpt.pt; for small, if absent, the one that ships: "
                    f"{pretrain.SHIPPED['small'].name})")
-    pretrain.add_preset_flag(p, presets, "this stage's settings")
+    plumbing.add_preset_flag(p, presets, "this stage's settings")
     p.add_argument("--data", help="dataset root written by collect.py (default: data/<preset>, "
                    "where missing tasks are collected first)")
     p.add_argument("--out", help=f"run folder root (default: runs/<preset>/{stage})")
@@ -325,18 +333,18 @@ def stage_paths(args, stage: str) -> tuple[str, str, Path]:
         # no pre-training of our own: the checkpoint that ships with the repository
         pretrained = str(shipped)
     if not Path(pretrained).exists():
-        raise collect.UserError(f"{pretrained}: no pre-trained checkpoint; make it with "
-                                f"`python pretrain.py --preset {args.preset}` (it collects, "
-                                "or at --preset paper names, the data it lacks), or pass "
-                                "--pretrained")
+        raise plumbing.UserError(f"{pretrained}: no pre-trained checkpoint; make it with "
+                                 f"`python pretrain.py --preset {args.preset}` (it collects, "
+                                 "or at --preset paper names, the data it lacks), or pass "
+                                 "--pretrained")
     out = Path(args.out or f"runs/{args.preset}/{stage}")
-    collect.check_writable(out, [out])
+    plumbing.check_writable(out, [out])
     return pretrained, args.data or f"data/{args.preset}", out
 
 
 def main(argv=None):
-    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=collect.HelpFormatter)
+    p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=plumbing.HelpFormatter)
     p.add_argument("--method", required=True, help=f"one of {', '.join(SINGLE + MULTI)}, or 'all' "
                    "(the nine single-task methods)")
     p.add_argument("--tasks", "--task", help="comma-separated tasks, e.g. hammer-v3, fine-tuned "
@@ -345,7 +353,7 @@ def main(argv=None):
     add_stage_flags(p, PRESETS, "finetune")  # runs go to OUT/<method>/<task>/
     p.add_argument("--count-params", action="store_true",
                    help="print trainable parameters as JSON and exit")
-    pretrain.add_config_flags(p, FinetuneConfig, PRESETS,
+    plumbing.add_config_flags(p, FinetuneConfig, PRESETS,
                               types={"lr": float, "dropout": float, "history_drop": float},
                               choices={"lr_schedule": LR_SCHEDULES,
                                        "state_stats": ("base", "task")})
@@ -353,23 +361,23 @@ def main(argv=None):
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]
     if unknown:
-        raise collect.UserError(f"unknown method {unknown[0]!r}; valid methods: "
-                                f"{', '.join(SINGLE + MULTI)}, all")
-    cfg = pretrain.make_config(FinetuneConfig, args, PRESETS[args.preset])
+        raise plumbing.UserError(f"unknown method {unknown[0]!r}; valid methods: "
+                                 f"{', '.join(SINGLE + MULTI)}, all")
+    cfg = plumbing.make_config(FinetuneConfig, args, PRESETS[args.preset])
     if args.count_params:
         for m in methods:
             print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))
         return
     tasks = collect.resolve_tasks(args.suite, args.tasks)
     pretrained, data, root = stage_paths(args, "finetune")
-    changed = pretrain.changed_fields(cfg, PRESETS[args.preset])
+    changed = plumbing.changed_fields(cfg, PRESETS[args.preset])
     for m in methods:
         for group in ([tasks] if m in MULTI else [[t] for t in tasks]):
             name = group[0] if len(group) == 1 else args.suite or "+".join(group)
             run(m, group, cfg, pretrained, data, root / m / name, changed, args.preset)
-            ev = collect.last_evaluation(root / m / name)
+            ev = pretrain.last_evaluation(root / m / name)
             print(f"{m} {name}: {pretrain.summary(ev) if ev else 'no evaluation'}")
 
 
 if __name__ == "__main__":
-    collect.run_main(main)
+    plumbing.run_main(main)

@@ -112,8 +112,8 @@ class ModulatedLinear(nn.Linear):
 
 def dropout_mask(shape, p, dtype, device):
     """A dropout mask already scaled by 1 / (1 - p): 0 with probability p (to 1 / 65536), else
-    1 / (1 - p). Four 16-bit draws per 64-bit random integer: ~3x cheaper on a CPU than torch's
-    Bernoulli sampler, which on a small model cost a third of every training step."""
+    1 / (1 - p). Four 16-bit draws per 64-bit random integer: on a CPU several times cheaper than
+    torch's Bernoulli sampler, a large part of a small model's training step."""
     n = math.prod(shape)
     bits = torch.randint(-2 ** 62, 2 ** 62, ((n + 3) // 4,), dtype=torch.int64, device=device)
     keep = bits.view(torch.int16)[:n].view(shape) >= round(-32768 + p * 65536)

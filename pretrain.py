@@ -28,7 +28,7 @@ import signal
 import sys
 import time
 from contextlib import nullcontext, redirect_stdout
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
 
@@ -38,12 +38,8 @@ import torch.distributed as dist
 
 import collect
 import model as M
-
-
-def flag(default, help, low=None):
-    """A dataclass field whose help text is also its --flag's help;
-    `low`: the smallest valid value."""
-    return field(default=default, metadata={"help": help, "low": low})
+import plumbing
+from plumbing import flag
 
 
 @dataclass
@@ -53,7 +49,7 @@ class PretrainConfig:
     suite: str | None = flag("mt40+dmc10", "tasks to train on: a suite, or several joined with '+'")
     tasks: str | None = flag(None, "comma-separated task names instead of --suite")
     data: str | None = flag(None, "dataset root written by collect.py (default: data/<preset>, "
-                             "where missing tasks are collected first)")
+                            "where missing tasks are collected first)")
     out: str | None = flag(None, "run folder: config.json, metrics.jsonl, ckpt.pt "
                                  "(default: runs/<preset>/pretrain)")
     model_size: str = flag("40M", f"one of {', '.join(M.SIZES)}, or LxW (layers x width, e.g. "
@@ -61,8 +57,6 @@ class PretrainConfig:
     action_head: str = flag("ce", "'ce': tokenized actions (MDDT); 'mse': one continuous action "
                                   "token (the single-domain DT of the appendix)")
     dropout: float = flag(0.2, "dropout in the trunk and on the embeddings", low=0.0)
-    embed_ln: bool = flag(True, "LayerNorm over the embedded tokens (the authors' HF Decision "
-                                "Transformer)")
     history_drop: float = flag(0.0, "training: each past timestep hides its action and reward "
                                     "tokens from later ones with this chance (0: the paper; not in "
                                     "the paper: stops copying)", low=0.0)
@@ -70,6 +64,9 @@ class PretrainConfig:
                                    "(not in the paper: small models learn to read the state much "
                                    "faster)")
     context: int = flag(5, "timesteps per sequence (9 tokens each: 45 tokens)", low=1)
+    # ablations: probes beside the paper's method, off at every preset
+    embed_ln: bool = flag(True, "LayerNorm over the embedded tokens (the authors' HF Decision "
+                                "Transformer)", ablation=True)
 
 
 @dataclass
@@ -113,25 +110,21 @@ PRESETS = {
                  eval_every=0, eval_episodes=1, log_every=10, ckpt_every=100, threads=1,
                  state_norm=True, history_drop=0.5),
     # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a
-    # small model learn far more per CPU-second (bench.py --only learn; README 'Learning per
-    # CPU-second'): standardised states, history dropout 0.5, no dropout; and a 10x higher lr for
-    # 0.57M parameters
+    # small model learn far more per CPU-second (bench.py --only learn): standardised states,
+    # history dropout 0.5, no dropout; and a 10x higher lr for 0.57M parameters
     "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000,
                   dropout=0.0, state_norm=True, history_drop=0.5, eval_every=12_000,
                   eval_episodes=10, log_every=100, ckpt_every=1000, threads=1),
     # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
     "paper": dict(),
 }
-DEFAULT_PRESET = "small"  # the same default preset in every stage
-
-
 # Fields a resumed run may change without changing what it computes (everything else must match).
 OPERATIONAL = {"eval_every", "eval_episodes", "log_every", "ckpt_every", "grad_accum", "bf16",
                "threads", "compile"}
 EVAL_SEED_OFFSET = 10_000  # evaluation episodes start from seeds the data collectors did not use
 
 
-class Stopped(collect.UserError):
+class Stopped(plumbing.UserError):
     """SIGTERM arrived; the checkpoint is written. Printed as one line like bad input."""
 
 
@@ -207,7 +200,7 @@ def load_datasets(tasks: list[str], data: str, preset: str | None = None):
         return load()
     cost = (" (the paper's SAC: hours per task)" if preset == "paper" else
             " (scripted and shipped experts: about a minute a task)")
-    raise collect.UserError(f"{gap}; make them with {' and '.join(f'`{c}`' for c in cmds)}{cost}")
+    raise plumbing.UserError(f"{gap}; make them with {' and '.join(f'`{c}`' for c in cmds)}{cost}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -254,7 +247,7 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
     # how often a step's action (its task's dims) repeats the step before's exactly
     repeats, pad, actions = np.zeros(n), ~act_mask.cpu().numpy(), np.zeros((n, A), np.float32)
     obs, t = vec.reset(), 0
-    progress = collect.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
+    progress = plumbing.Progress(max(s.max_steps for s in vec.specs), label, unit="env steps")
     while not vec.done.all():
         for h in hist.values():
             # slide the window one step (numpy copies overlapping slices safely)
@@ -302,10 +295,59 @@ def evaluate(model, tasks: list[str], targets: dict, episodes: int = 10, seed: i
                 r["normalized_score_own_data"] = collect.own_data_score(
                     task, r["return"], targets[task].meta)
         if n_keys:   # the keys this task selected while acting, by share
-            r["keys"] = collect.key_shares(key_counts.view(len(tasks), n_keys)[i].cpu().numpy())
+            r["keys"] = key_shares(key_counts.view(len(tasks), n_keys)[i].cpu().numpy())
         per_task[task] = r
-    return {"aggregate": collect.aggregate_scores(per_task), "tasks": per_task,
+    return {"aggregate": aggregate_scores(per_task), "tasks": per_task,
             "acting_dtype": "float32"}
+
+
+def task_score(task: str, result: dict) -> float:
+    """The paper's per-task measure of one evaluated task: the success rate on Meta-World, the
+    normalized score (paper constants) of its mean return on DMControl."""
+    if collect.domain_of(task) == "metaworld":
+        return result["success_rate"]
+    return collect.normalized_score(task, result["return"])
+
+
+def key_shares(counts) -> dict:
+    """Selection counts per key (K,) -> {key index: its share}, largest first, shares >= 0.005
+    (rounded to 3 digits): which keys of a pool a task used."""
+    counts = np.asarray(counts, float)
+    total = counts.sum()
+    if total == 0:
+        return {}
+    order = np.argsort(-counts, kind="stable")
+    return {str(k): round(float(counts[k] / total), 3) for k in order if counts[k] / total >= 0.005}
+
+
+def top_keys(shares: dict | None, n: int = 3) -> str:
+    """key_shares' {key: share} -> '3 (0.91), 7 (0.09)': the n most selected; '' for none."""
+    return ", ".join(f"{k} ({v:.2f})" for k, v in list((shares or {}).items())[:n])
+
+
+def aggregate_scores(per_task: dict) -> dict:
+    """An evaluation's aggregates over its tasks (task -> result): the mean return (the paper's
+    'Mean Reward'), and per domain the mean success rate (last step; any step beside it) or the mean
+    normalized score."""
+    mw = [r for t, r in per_task.items() if collect.domain_of(t) == "metaworld"]
+    dmc = [task_score(t, r) for t, r in per_task.items() if collect.domain_of(t) == "dmcontrol"]
+    agg = {"mean_return": float(np.mean([r["return"] for r in per_task.values()]))}
+    if mw:
+        agg["metaworld_success_rate"] = float(np.mean([r["success_rate"] for r in mw]))
+        agg["metaworld_success_rate_any"] = float(np.mean([r["success_rate_any"] for r in mw]))
+    if dmc:
+        agg["dmcontrol_normalized_score"] = float(np.mean(dmc))
+    return agg
+
+
+def last_evaluation(run) -> dict | None:
+    """A run folder's latest evaluation, {"step", "aggregate", "tasks", "acting_dtype"}, from its
+    metrics.jsonl (the one place an evaluation is stored); None before the first."""
+    evals = [r for r in plumbing.read_jsonl(Path(run) / "metrics.jsonl") if "eval" in r]
+    if not evals:
+        return None
+    return {"step": evals[-1]["step"], "aggregate": evals[-1]["eval"], "tasks": evals[-1]["tasks"],
+            "acting_dtype": evals[-1].get("acting_dtype")}   # None: acted before fp32 was fixed
 
 
 def summary(ev: dict) -> str:
@@ -363,7 +405,7 @@ def save_checkpoint(path: Path, model, optimizer, step, data_rng, record, rank, 
             "rng": {"data": data_rng.bit_generator.state, "torch": torch_rng,
                     "python": random.getstate()},
             "config": record}
-    collect.atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
+    plumbing.atomic_write(path, lambda tmp: torch.save(ckpt, tmp))
 
 
 PATHS = {"suite", "tasks", "data", "out"}  # where a run reads and writes, not what it computes
@@ -387,23 +429,23 @@ def check_compatible(saved: dict, record: dict, path) -> None:
                      f"and lacks {', '.join(added) or 'none'}"
                      if gone or added else "tasks in another order")
     if diffs:
-        raise collect.UserError(f"{path} is from another run ({'; '.join(diffs)}); pass the same "
-                                "flags to continue it, or a new --out")
+        raise plumbing.UserError(f"{path} is from another run ({'; '.join(diffs)}); pass the same "
+                                 "flags to continue it, or a new --out")
 
 
 def sequences_per_micro_batch(cfg: TrainConfig, world: int) -> int:
     """The batch split over `world` processes and --grad-accum steps."""
     per_rank, rem = divmod(cfg.batch_size, world * cfg.grad_accum)
     if rem or per_rank == 0:
-        raise collect.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
-                                f"processes ({world}) times --grad-accum ({cfg.grad_accum})")
+        raise plumbing.UserError(f"--batch-size {cfg.batch_size} must be a multiple of the "
+                                 f"processes ({world}) times --grad-accum ({cfg.grad_accum})")
     return per_rank
 
 
 def restore(ckpt_path: Path, record: dict, raw, optimizer, data_rng, rank, world, device) -> int:
     """Load a killed run's checkpoint into model, optimizer and RNGs (after checking that it is
     this run's); -> its step."""
-    ckpt = collect.read_checkpoint(ckpt_path, device)
+    ckpt = plumbing.read_checkpoint(ckpt_path, device)
     check_compatible(ckpt["config"], record, ckpt_path)
     raw.load_state_dict(ckpt["model"])
     optimizer.load_state_dict(ckpt["optimizer"])
@@ -419,7 +461,7 @@ def restore(ckpt_path: Path, record: dict, raw, optimizer, data_rng, rank, world
 
 def check_finite(loss: float, grad_norm: float, step: int) -> None:
     """A NaN or infinite loss stops the run before it touches the weights (FloatingPointError, as
-    SAC's diverged action: collect.run_main prints either as one line)."""
+    SAC's diverged action: plumbing.run_main prints either as one line)."""
     for what, x in (("loss", loss), ("gradient norm", grad_norm)):
         if not math.isfinite(x):
             raise FloatingPointError(f"{what} became {'NaN' if math.isnan(x) else x} at step "
@@ -449,63 +491,114 @@ class StopSignal:
         return self.flag
 
 
+def open_run(out: Path, record: dict, stage: bool, resume: bool, raw, optimizer, data_rng,
+             rank: int, world: int, device, bf16: bool) -> int:
+    """Start the run folder, or continue a killed run from out/ckpt.pt (model, optimizer, RNGs);
+    -> the step to start from. metrics.jsonl keeps only what the checkpoint has seen; a stage's
+    run (record given) also writes config.json."""
+    ckpt_path, metrics_path, step = out / "ckpt.pt", out / "metrics.jsonl", 0
+    if not ckpt_path.exists() and (out / "resume.pt").exists():   # compact_checkpoint's copy
+        ckpt_path = out / "resume.pt"
+    if ckpt_path.exists():
+        if not resume:
+            raise plumbing.UserError(f"{ckpt_path} exists; pass --resume to continue that run, "
+                                     "or a new --out")
+        step = restore(ckpt_path, record, raw, optimizer, data_rng, rank, world, device)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        kept = plumbing.read_jsonl(metrics_path, upto=step)
+        plumbing.atomic_write(metrics_path, lambda tmp: Path(tmp).write_text(
+            "".join(json.dumps(r) + "\n" for r in kept)))
+        if stage:
+            plumbing.write_json(out / "config.json", {**record, "world_size": world, "bf16": bf16})
+    return step
+
+
+def micro_batches(batch: dict, cfg: TrainConfig, rank: int, world: int):
+    """This rank's grad_accum slices of the global batch (rank r takes the r-th block of them)."""
+    per_rank = sequences_per_micro_batch(cfg, world)
+    for a in range(cfg.grad_accum):
+        i = rank * cfg.grad_accum + a
+        yield {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
+
+
+def micro_batch_weights(part: dict, n_valid: float, context: int, cfg: TrainConfig,
+                        world: int) -> tuple[float, float]:
+    """The factors of one micro-batch's action loss and method loss in its rank's backward.
+    The update's loss is the mean over the global batch's n_valid action tokens: sum over micro-
+    batches of (n_mb / n_valid) * mean_mb; DDP averages gradients over ranks, hence * world. The
+    method's loss is the mean over all grad_accum * world micro-batches: 1 / grad_accum per rank."""
+    share = float(part["act_dim"].sum()) * context / n_valid
+    return share * world, 1.0 / cfg.grad_accum
+
+
+class Metrics:
+    """metrics.jsonl and the progress line, on rank 0: the mean loss of every log_every updates
+    with the learning rate, gradient norm and throughput; evaluations as they come."""
+
+    def __init__(self, path: Path, cfg: TrainConfig, tokens_per_step: int, rank: int):
+        self.path, self.cfg, self.tokens_per_step, self.rank = path, cfg, tokens_per_step, rank
+        self.progress = plumbing.Progress(cfg.steps, f"train {path.parent.name}") if rank == 0 \
+            else None
+        self.loss, self.steps, self.t = 0.0, 0, time.time()
+
+    def write(self, entry: dict) -> None:
+        if self.rank == 0:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(entry) + "\n")
+
+    def restart_clock(self) -> None:   # evaluations do not count as training time
+        self.t = time.time()
+
+    def update(self, step: int, loss: float, lr: float, grad_norm: float, aux: float | None):
+        self.loss, self.steps = self.loss + loss, self.steps + 1
+        if step % self.cfg.log_every == 0 or step == self.cfg.steps:
+            dt = time.time() - self.t
+            entry = {"step": step, "loss": self.loss / self.steps, "lr": lr,
+                     "grad_norm": grad_norm,
+                     "tokens_per_s": round(self.tokens_per_step * self.steps / dt),
+                     "steps_per_s": round(self.steps / dt, 3)}
+            self.write(entry if aux is None else {**entry, "aux_loss": aux})
+            self.loss, self.steps, self.t = 0.0, 0, time.time()
+        if self.progress:
+            self.progress.update(step, f"loss {loss:.4f} lr {lr:.2e}")
+
+
 def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict | None = None,
           eval_tasks=None, eval_targets=None, resume: bool = False, optimizer=None):
     """Train `model` on `datasets` (task -> collect.Dataset) for cfg.steps updates, writing
     metrics.jsonl (losses and evaluations) and ckpt.pt into the run folder `out`; -> the final
-    evaluation, {"step", "aggregate", "tasks"} (None without one). Every stage trains through
-    here:
-
-      * freeze parameters before calling: the optimizer gets exactly the trainable ones;
-      * method: None (the plain MDDT) or a method of model.py attached to the model, called
-        `kwargs, aux = method(model, batch, task)` on every micro-batch: kwargs go to the MDDT
-        (prompt, prefix, mod), aux["loss"] is added to the action loss; task (B,): each sample's
-        index into eval_tasks;
-      * record: what config.json and the checkpoint record beside the loop (e.g. the stage);
-      * eval_tasks / eval_targets: what `evaluate` runs (default: the training tasks);
-      * optimizer: an AdamW over the trainable parameters to continue (continual.py keeps one
-        across its sequence); default a new one (model.configure_optimizer).
-
-    Every process draws the same global batch and takes its slice, each micro-batch's loss weighted
-    by its share of the batch's action tokens: 1 process, N processes (torchrun: DDP) and any
-    --grad-accum compute the same update, up to rounding.
-    """
-    # 1) processes, device, optimizer, RNGs; resume a killed run
+    evaluation, {"step", "aggregate", "tasks"} (None without one). Every stage trains here:
+    freeze parameters first (the optimizer gets the trainable ones); method: None (the plain MDDT)
+    or a method of model.py, `kwargs, aux = method(model, batch, task)` on every micro-batch (kwargs
+    go to the MDDT, aux["loss"] is added; task: each sample's index into eval_tasks); record: what
+    config.json and the checkpoint record beside the loop; eval_tasks / eval_targets: what
+    `evaluate` runs (default: the training tasks); optimizer: an AdamW to continue (continual.py
+    keeps one across its sequence). Any process count and --grad-accum make the same update."""
+    # 1) processes, device, optimizer, RNGs; a killed run resumes
     rank, world, device = distributed()
     out, tasks = Path(out), list(datasets)
-    ckpt_path, metrics_path = out / "ckpt.pt", out / "metrics.jsonl"
-    per_rank = sequences_per_micro_batch(cfg, world)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    bf16 = cfg.bf16 and collect.bf16_available(device)
+    bf16 = cfg.bf16 and plumbing.bf16_available(device)
     raw = model.to(device)   # the MDDT itself; `model` may become its DDP wrapper
-    if optimizer is None:
-        optimizer = raw.configure_optimizer(cfg.weight_decay, cfg.lr, (cfg.beta1, cfg.beta2))
+    optimizer = optimizer or raw.configure_optimizer(cfg.weight_decay, cfg.lr,
+                                                     (cfg.beta1, cfg.beta2))
     data_rng = np.random.default_rng(cfg.seed)   # the same on every rank: the same global batch
     torch.manual_seed(cfg.seed + rank)           # dropout: each rank its own masks
     eval_tasks, eval_targets = eval_tasks or tasks, eval_targets or datasets
     task_ids = torch.tensor([eval_tasks.index(t) if t in eval_tasks else i
                              for i, t in enumerate(tasks)])
-    stage = record is not None   # a stage's run (with a config.json), not one task of a sequence
-    record = {**(record or {}), "train": dataclasses.asdict(cfg),
-              "model": dataclasses.asdict(raw.cfg), "tasks": tasks}
-    step = 0
-    if ckpt_path.exists():
-        if not resume:
-            raise collect.UserError(f"{ckpt_path} exists; pass --resume to continue that run, "
-                                    "or a new --out")
-        step = restore(ckpt_path, record, raw, optimizer, data_rng, rank, world, device)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        kept = collect.read_jsonl(metrics_path, upto=step)   # what the checkpoint has seen
-        collect.atomic_write(metrics_path, lambda tmp: Path(tmp).write_text(
-            "".join(json.dumps(r) + "\n" for r in kept)))
-        if stage:
-            collect.write_json(out / "config.json", {**record, "world_size": world, "bf16": bf16})
+    stage, record = record is not None, {**(record or {}), "train": dataclasses.asdict(cfg),
+                                         "model": dataclasses.asdict(raw.cfg), "tasks": tasks}
+    step = open_run(out, record, stage, resume, raw, optimizer, data_rng, rank, world, device, bf16)
     if world > 1:
         model = torch.nn.parallel.DistributedDataParallel(
             model, [device] if device.type == "cuda" else None)
     params = [p for g in optimizer.param_groups for p in g["params"]]
+    context = raw.cfg.context
+    metrics = Metrics(out / "metrics.jsonl", cfg, cfg.batch_size * context *
+                      raw.cfg.tokens_per_step, rank)
 
     def action_loss(mb, kw):   # CE over action tokens (MSE for the DT) on one micro-batch
         with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
@@ -514,53 +607,37 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
     if cfg.compile and method is None:   # the methods' hooks change per batch: eager
         action_loss = torch.compile(action_loss, dynamic=False)
 
-    def log(entry):
-        if rank == 0:
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(entry) + "\n")
-
     def run_eval():
         if rank != 0 or cfg.eval_episodes == 0:
             return None
         ev = evaluate(raw, eval_tasks, eval_targets, cfg.eval_episodes,
                       cfg.seed + EVAL_SEED_OFFSET, device, method, label=f"eval @ {step}")
-        ev["step"] = step
-        log({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"],
-             "acting_dtype": ev["acting_dtype"]})
+        metrics.write({"step": step, "eval": ev["aggregate"], "tasks": ev["tasks"],
+                       "acting_dtype": ev["acting_dtype"]})
         print(f"eval @ {step}: {summary(ev)}", file=sys.stderr)
-        return ev
+        return {**ev, "step": step}
 
-    progress = collect.Progress(cfg.steps, f"train {out.name}") if rank == 0 else None
-    context = raw.cfg.context
-    tokens_per_step = cfg.batch_size * context * raw.cfg.tokens_per_step
-    window_loss, window_steps, t_log = 0.0, 0, time.time()
     model.train()
     with StopSignal(world, device) as stop:
         while step < cfg.steps:
-            # 2) the learning rate of this step (appendix 'Pre-training': warm-up, cosine), a batch
+            # 2) this update's learning rate (appendix 'Pre-training': warm-up, cosine), a batch
             lr = lr_at(step, cfg)
             for g in optimizer.param_groups:
                 g["lr"] = lr
             batch = sample_batch([datasets[t] for t in tasks], cfg.batch_size, context, data_rng)
             n_valid = float((batch["act_dim"] * context).sum())   # action tokens with a loss
             stats = torch.zeros(2, device=device)                 # action loss, method's loss
-            # 3) forward and backward over this rank's micro-batches
-            for a in range(cfg.grad_accum):
-                i = rank * cfg.grad_accum + a
-                part = {k: v[i * per_rank:(i + 1) * per_rank] for k, v in batch.items()}
+            # 3) forward and backward, micro-batch by micro-batch
+            for a, part in enumerate(micro_batches(batch, cfg, rank, world)):
                 mb = to_tensors(part, device)
                 kw, aux = method(raw, mb, task_ids[part["task"]].to(device)) if method else ({}, {})
-                sync = a == cfg.grad_accum - 1 or world == 1
-                with (nullcontext() if sync else model.no_sync()):
+                w_action, w_aux = micro_batch_weights(part, n_valid, context, cfg, world)
+                syncs = a == cfg.grad_accum - 1   # DDP syncs gradients on a rank's last backward
+                with (model.no_sync() if world > 1 and not syncs else nullcontext()):
                     loss = action_loss(mb, kw)
-                    # its share of the global mean; DDP averages over ranks, hence * world
-                    w = float(part["act_dim"].sum()) * context / n_valid
-                    total = loss * w * world
-                    stats[0] += loss.detach() * w
-                    if "loss" in aux:
-                        total = total + aux["loss"] / cfg.grad_accum
-                        stats[1] += aux["loss"].detach() / (cfg.grad_accum * world)
-                    total.backward()
+                    aux_loss = aux.get("loss", torch.zeros((), device=device))
+                    (loss * w_action + aux_loss * w_aux).backward()
+                stats += torch.stack([loss.detach() * w_action, aux_loss.detach() * w_aux]) / world
             if world > 1:
                 dist.all_reduce(stats)
             # 4) clip, refuse a non-finite loss before it touches the weights, update
@@ -570,33 +647,22 @@ def train(model, method, datasets: dict, cfg: TrainConfig, out, *, record: dict 
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
             step += 1
-            window_loss, window_steps = window_loss + loss_value, window_steps + 1
             # 5) log, evaluate, checkpoint (evaluation first: checkpoint k means evaluation k done)
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                dt = time.time() - t_log
-                entry = {"step": step, "loss": window_loss / window_steps, "lr": lr,
-                         "grad_norm": grad_norm,
-                         "tokens_per_s": round(tokens_per_step * window_steps / dt),
-                         "steps_per_s": round(window_steps / dt, 3)}
-                if method is not None:
-                    entry["aux_loss"] = float(stats[1])
-                log(entry)
-                window_loss, window_steps, t_log = 0.0, 0, time.time()
-            if progress:
-                progress.update(step, f"loss {loss_value:.4f} lr {lr:.2e}")
+            metrics.update(step, loss_value, lr, grad_norm,
+                           None if method is None else float(stats[1]))
             evaluate_now = cfg.eval_every > 0 and step % cfg.eval_every == 0 and step < cfg.steps
             if evaluate_now:
                 run_eval()
-                t_log = time.time()
+                metrics.restart_clock()
             stopping = stop.requested()
             if step % cfg.ckpt_every == 0 or evaluate_now or stopping or step == cfg.steps:
-                save_checkpoint(ckpt_path, raw, optimizer, step, data_rng, record, rank, world,
-                                device)
+                save_checkpoint(out / "ckpt.pt", raw, optimizer, step, data_rng, record, rank,
+                                world, device)
             if stopping:
-                raise Stopped(f"stopped by SIGTERM at step {step}; {ckpt_path} is written, "
+                raise Stopped(f"stopped by SIGTERM at step {step}; {out / 'ckpt.pt'} is written, "
                               "continue with --resume")
     # 6) the final evaluation, unless the last one is of this step (a resumed, finished run)
-    last = collect.last_evaluation(out) if rank == 0 else None
+    last = last_evaluation(out) if rank == 0 else None
     return last if last is not None and last["step"] == step else run_eval()
 
 
@@ -633,13 +699,13 @@ def load_pretrained(path, device="cpu", dropout=None, history_drop=None) -> M.MD
     """The model of a pre-training checkpoint (ckpt.pt, or the weights-only export of
     `export_weights`). dropout, history_drop: train with these instead of the base's (None: the
     base's)."""
-    ckpt = collect.read_checkpoint(path, device)
+    ckpt = plumbing.read_checkpoint(path, device)
     config = ckpt.get("config") if isinstance(ckpt.get("config"), dict) else {}
     stage = config.get("stage", "pretrain") if "model" in config and "model" in ckpt else None
     if stage != "pretrain":
         what = f"a {stage} checkpoint" if stage else "not a checkpoint of pretrain.py"
-        raise collect.UserError(f"{path}: {what}, not a pre-trained MDDT; pass "
-                                "runs/<preset>/pretrain/ckpt.pt or an export of it")
+        raise plumbing.UserError(f"{path}: {what}, not a pre-trained MDDT; pass "
+                                 "runs/<preset>/pretrain/ckpt.pt or an export of it")
     overrides = {k: v for k, v in dict(dropout=dropout, history_drop=history_drop).items()
                  if v is not None}
     return M.from_checkpoint(ckpt, **overrides).to(device)
@@ -650,69 +716,36 @@ def load_pretrained(path, device="cpu", dropout=None, history_drop=None) -> M.MD
 SHIPPED = {"small": Path(__file__).resolve().parent / "results/small/model.pt"}
 
 
+KEEP_FP32 = ("state_mean", "state_std")   # the state scale: bf16's 3 digits would shift positions
+
+
+def to_bf16(state: dict) -> dict:
+    return {k: v.bfloat16() if v.is_floating_point() and not k.endswith(KEEP_FP32) else v
+            for k, v in state.items()}
+
+
 def export_weights(ckpt_path, out_path) -> str:
     """ckpt.pt -> weights in bf16 and the config, without optimizer or RNG state (a few MB);
     -> its sha256."""
-    ckpt = collect.read_checkpoint(ckpt_path)
-    # the state scale stays fp32: bf16's 3 digits would shift positions
-    keep = ("state_mean", "state_std")
-    small = {"model": {k: v.bfloat16() if v.is_floating_point() and not k.endswith(keep) else v
-                       for k, v in ckpt["model"].items()},
-             "config": ckpt["config"], "step": ckpt["step"]}
-    collect.atomic_write(out_path, lambda tmp: torch.save(small, tmp))
+    ckpt = plumbing.read_checkpoint(ckpt_path)
+    small = {"model": to_bf16(ckpt["model"]), "config": ckpt["config"], "step": ckpt["step"]}
+    plumbing.atomic_write(out_path, lambda tmp: torch.save(small, tmp))
     return hashlib.sha256(Path(out_path).read_bytes()).hexdigest()
 
 
+def compact_checkpoint(ckpt_path, out_path) -> None:
+    """ckpt.pt -> resume.pt: the same with the weights and AdamW's moments in bf16, a third of the
+    size: small enough for git, so that a long run continues on another machine (`--resume` reads
+    it where ckpt.pt is missing; the optimizer casts the moments back to fp32)."""
+    ckpt = plumbing.read_checkpoint(ckpt_path)
+    opt = ckpt["optimizer"]
+    state = {i: {k: v.bfloat16() if k != "step" and v.is_floating_point() else v
+                 for k, v in s.items()} for i, s in opt["state"].items()}
+    small = {**ckpt, "model": to_bf16(ckpt["model"]), "optimizer": {**opt, "state": state}}
+    plumbing.atomic_write(out_path, lambda tmp: torch.save(small, tmp))
+
+
 # --------------------------------------------------------------------------------------------------
-
-def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> None:
-    """A --flag for every field of the dataclass `cls` (bools: --x / --no-x); its help shows the
-    default and each preset's value. argparse's default is None = not given (so presets can fill
-    it in). types: field -> type where the default (None) does not tell it;
-    choices: field -> allowed values."""
-    types, choices = types or {}, choices or {}
-    for f in dataclasses.fields(cls):
-        name = "--" + f.name.replace("_", "-")
-        kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
-        by_preset = ", ".join(f"{p} {v[f.name]}" for p, v in presets.items() if f.name in v)
-        # a None default is explained by the help text itself ("default: ...")
-        shown = [] if f.default is None else [f"default {f.default}"]
-        shown += [by_preset] if by_preset else []
-        help = (f.metadata["help"] + (f" ({'; '.join(shown)})" if shown else "")).replace("%", "%%")
-        if kind is bool:
-            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=None,
-                                help=help)
-        else:
-            parser.add_argument(name, type=kind, default=None, choices=choices.get(f.name),
-                                help=help)
-
-
-def make_config(cls, args, preset: dict):
-    """dataclass defaults < preset < the flags that were given; a value below a field's `low` is one
-    UserError naming its flag."""
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
-             if getattr(args, f.name, None) is not None}
-    cfg = cls(**{k: v for k, v in {**preset, **given}.items() if k in cls.__dataclass_fields__})
-    for f in dataclasses.fields(cls):
-        value, low = getattr(cfg, f.name), f.metadata.get("low")
-        if low is not None and value is not None and value < low:
-            raise collect.UserError(f"--{f.name.replace('_', '-')} must be at least {low}, "
-                                    f"got {value}")
-    return cfg
-
-
-def changed_fields(cfg, preset: dict) -> dict:
-    """The settings of `cfg` that differ from its preset's: what the flags changed (an ablation's
-    label in analyze.py)."""
-    default = dataclasses.asdict(type(cfg)(**preset))
-    return {k: v for k, v in dataclasses.asdict(cfg).items() if v != default[k]}
-
-
-def add_preset_flag(parser, presets: dict, what: str) -> None:
-    parser.add_argument("--preset", choices=list(presets), default=DEFAULT_PRESET,
-                        help=f"{what}; data/<preset> and runs/<preset>/... are the default paths "
-                             "(default %(default)s)")
-
 
 def model_size(text: str) -> str:
     """--model-size's type: a named size or LxW (argparse prints the ValueError's message)."""
@@ -726,17 +759,18 @@ def model_size(text: str) -> str:
 def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Namespace]:
     """dataclass defaults < --preset < flags.
     Every PretrainConfig and TrainConfig field is a --flag."""
-    p = collect.ArgumentParser(description=__doc__.split("\n")[0],
-                               formatter_class=collect.HelpFormatter)
-    add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; paper: the "
-                                "paper's settings (the dataclass defaults)")
+    p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=plumbing.HelpFormatter)
+    plumbing.add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; "
+                             "paper: the paper's settings (the dataclass defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
-    add_config_flags(p, PretrainConfig, PRESETS,
-                     types={"model_size": model_size}, choices={"action_head": ["ce", "mse"]})
-    add_config_flags(p, TrainConfig, PRESETS)
+    plumbing.add_config_flags(p, PretrainConfig, PRESETS, types={"model_size": model_size},
+                              choices={"action_head": ["ce", "mse"]})
+    plumbing.add_config_flags(p, TrainConfig, PRESETS)
     args = p.parse_args(argv)
     preset = PRESETS[args.preset]
-    run, loop = make_config(PretrainConfig, args, preset), make_config(TrainConfig, args, preset)
+    run = plumbing.make_config(PretrainConfig, args, preset)
+    loop = plumbing.make_config(TrainConfig, args, preset)
     run.data = run.data or f"data/{args.preset}"
     run.out = run.out or f"runs/{args.preset}/pretrain"
     if args.tasks and args.suite is None:  # --tasks replaces the default suite
@@ -750,7 +784,7 @@ def main(argv=None):
     rank = int(os.environ.get("RANK", 0))
     sequences_per_micro_batch(loop, int(os.environ.get("WORLD_SIZE", 1)))
     if rank == 0:
-        collect.check_writable(Path(run.out), [Path(run.out)])
+        plumbing.check_writable(Path(run.out), [Path(run.out)])
     datasets = load_datasets(tasks, run.data, args.preset)
     net = build_model(run, datasets, loop.seed)
     if rank == 0:
@@ -767,4 +801,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    collect.run_main(main)
+    plumbing.run_main(main)

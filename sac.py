@@ -4,17 +4,25 @@
     run = sac.train(env, 100_000, sac.SACConfig.dmcontrol(), act_dim=6)   # -> its replay buffer
     run["agent"].act(obs, deterministic=True)                            # the trained policy
 
-Pure algorithm: torch and numpy only; `collect.py` gives it the environments and writes its replay
-buffers (`--policy sac`) and its trained actors (`--train-experts`).
+The algorithm knows no task: `collect.py` gives it the environments and writes its replay buffers
+(`--policy sac`); at the end, resumable runs and the shipped DMControl experts (`train_expert`,
+`Expert`; `collect.py --train-experts`, `--policy expert`).
 """
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import sys
+import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from plumbing import Progress, UserError, atomic_write
 
 # SAC, the paper's data collector (appendix 'Dataset'): one expert per task, trained online; its
 # whole replay buffer (random to expert behaviour) is the dataset.
@@ -372,10 +380,26 @@ def evaluate(agent: SAC, env, episodes: int) -> tuple[float, float]:
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+def _rng_state(env):
+    return env.get_rng_state() if hasattr(env, "get_rng_state") else None
+
+
+def restore(state: dict, run: dict, agent: SAC, buf: ReplayBuffer, rng, env, eval_env) -> dict:
+    """A checkpointed run's agent, buffer, RNGs and environments' RNGs back in place; -> its
+    bookkeeping (the keys of `run`)."""
+    agent.load_state_dict(state["agent"])
+    buf.load(state["buffer"])
+    rng.bit_generator.state = state["np_rng"]
+    for e, key in ((env, "env_rng"), (eval_env, "eval_env_rng")):
+        if e is not None and state.get(key) is not None and hasattr(e, "set_rng_state"):
+            e.set_rng_state(state[key])
+    return {k: (list(state.get(k, v)) if isinstance(v, list) else state[k]) for k, v in run.items()}
+
+
 def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress=None,
-                eval_env=None, eval_every: int = 10_000, eval_episodes: int = 10,
-                state: dict | None = None, checkpoint_every: int = 0, on_checkpoint=None,
-                act_dim: int = None, on_eval=None) -> dict:
+          eval_env=None, eval_every: int = 10_000, eval_episodes: int = 10,
+          state: dict | None = None, checkpoint_every: int = 0, on_checkpoint=None,
+          act_dim: int = None, on_eval=None) -> dict:
     """Train SAC for `steps` environment steps in total and return its whole replay buffer.
 
     env: gym-style, reset() -> (obs, info), step(a) -> (obs, reward, terminated, truncated, info),
@@ -409,23 +433,13 @@ def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress
     run = {"step": 0, "episode_ends": [], "episode_returns": [], "episode_successes": [],
            "episode_last_successes": [], "curve": []}
     if state is not None:
-        agent.load_state_dict(state["agent"])
-        buf.load(state["buffer"])
-        rng.bit_generator.state = state["np_rng"]
-        run = {k: (list(state.get(k, v)) if isinstance(v, list) else state[k])
-               for k, v in run.items()}
-        for e, key in ((env, "env_rng"), (eval_env, "eval_env_rng")):
-            if e is not None and state.get(key) is not None and hasattr(e, "set_rng_state"):
-                e.set_rng_state(state[key])
-
-    def rng_state(e):
-        return e.get_rng_state() if hasattr(e, "get_rng_state") else None
+        run = restore(state, run, agent, buf, rng, env, eval_env)
 
     def snapshot() -> dict:
         return {**{k: (list(v) if isinstance(v, list) else v) for k, v in run.items()},
                 "agent": agent.state_dict(), "buffer": buf.arrays(),
-                "np_rng": rng.bit_generator.state, "env_rng": rng_state(env),
-                "eval_env_rng": rng_state(eval_env)}
+                "np_rng": rng.bit_generator.state, "env_rng": _rng_state(env),
+                "eval_env_rng": _rng_state(eval_env)}
 
     t, last_ckpt = run["step"], run["step"]
     ep_ret, ep_success, losses, stop = 0.0, False, None, False
@@ -476,9 +490,161 @@ def train(env, steps: int, cfg: SACConfig = SACConfig(), seed: int = 0, progress
     run["step"] = t
     data = buf.arrays()
     return {"observations": data["obs"], "actions": data["act"], "rewards": data["rew"],
-            "terminals": data["done"].astype(bool),
-            "episode_ends": np.asarray(run["episode_ends"], np.int64),
-            "episode_returns": np.asarray(run["episode_returns"], np.float64),
-            "episode_successes": np.asarray(run["episode_successes"], bool),
-            "episode_last_successes": np.asarray(run["episode_last_successes"], bool),
-            "curve": run["curve"], "state": snapshot(), "agent": agent}
+            "terminals": data["done"].astype(bool), "curve": run["curve"], "state": snapshot(),
+            "agent": agent, **{k: np.asarray(run[k], dtype) for k, dtype in (
+                ("episode_ends", np.int64), ("episode_returns", np.float64),
+                ("episode_successes", bool), ("episode_last_successes", bool))}}
+
+
+# --------------------------------------------------------------------------------------------------
+# Resumable runs and the shipped DMControl experts (collect.py --train-experts, --policy expert)
+
+# SACConfig fields that only change speed: a run may resume with other values of these
+SPEED_FIELDS = ("compile", "bf16", "threads")
+
+
+def checkpointable(x):
+    """numpy arrays -> tensors, recursively: a checkpoint torch.load(weights_only=True) can read."""
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(x.copy())
+    if isinstance(x, dict):
+        return {k: checkpointable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [checkpointable(v) for v in x]
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def read_state(state_file: Path, cfg: SACConfig, steps: int) -> dict:
+    """A killed run's state (train's on_checkpoint), checked against this run's settings; any
+    problem is one UserError that names the resume folder to delete (never torch's advice to
+    unpickle it with weights_only=False, which could run code)."""
+    fresh = f"delete {state_file.parent} to start this task's SAC run afresh"
+    try:
+        state = torch.load(state_file, weights_only=True)
+        saved = state["agent"]["config"]
+        step = int(state["step"])
+    except Exception as e:   # truncated, foreign or from another version; torch raises many kinds
+        raise UserError(f"{state_file}: unreadable SAC resume state ({type(e).__name__}); {fresh}")
+    diff = [f"{k}={saved.get(k)!r}, now {v!r}" for k, v in asdict(cfg).items()
+            if k not in SPEED_FIELDS and saved.get(k) != v]
+    if diff:
+        raise UserError(f"{state_file}: saved by a run with other settings ({'; '.join(diff)}); "
+                        f"resume with that run's --preset, or {fresh}")
+    if step > steps:
+        raise UserError(f"{state_file}: the saved run is at step {step}, past --steps {steps}; "
+                        f"give --steps {step} or more, or {fresh}")
+    return state
+
+
+def save_state(state_file: Path, state: dict) -> None:
+    """train's on_checkpoint state -> state_file, atomically (a kill mid-write keeps the last)."""
+    state_file.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(state_file, lambda tmp: torch.save(checkpointable(state), tmp))
+
+
+# 2 hidden layers (standard SAC) instead of the paper's 3: twice the updates/s on a CPU core
+EXPERT_SAC = dict(hidden=256, n_hidden=2)
+
+
+def save_expert(path: Path, agent: SAC) -> None:
+    """The actor alone, in fp16 (a few hundred KB: it ships in git); the file's name is its task."""
+    cfg = agent.cfg
+    atomic_write(path, lambda tmp: torch.save({
+        "task": Path(path).stem,
+        "sac": {k: getattr(cfg, k) for k in ("hidden", "n_hidden", "ln_act", "leaky_slope")},
+        "actor": {k: v.half() for k, v in agent.actor.items()}}, tmp))
+
+
+class Expert:
+    """A shipped actor (experts/<task>.pt): obs (obs_dim,) raw task dims -> action in [-1, 1]."""
+
+    def __init__(self, path: Path, obs_dim: int):
+        path, task = Path(path), Path(path).stem
+        retrain = f"python collect.py --tasks {task} --train-experts"
+        if not path.exists():
+            have = sorted(p.stem for p in path.parent.glob("*.pt"))
+            raise UserError(f"{path}: no expert for {task} (experts exist for "
+                            f"{', '.join(have) or 'no task'}); train one with `{retrain}`, or use "
+                            "--policy sac")
+        try:
+            ckpt = torch.load(path, weights_only=True)
+            self.cfg = SACConfig(**ckpt["sac"], compile=False, bf16=False)
+            self.actor = {k: v.float() for k, v in ckpt["actor"].items()}
+            ok = ckpt["task"] == task and self.actor["in_w"].shape[1] == obs_dim
+        except Exception as e:   # torn, foreign, or from another version
+            raise UserError(f"{path}: unreadable expert ({type(e).__name__}); restore it with "
+                            f"`git checkout -- {path}` or train it again with `{retrain}`")
+        if not ok:
+            raise UserError(f"{path}: holds an expert for another task or observation size; "
+                            f"restore it with `git checkout -- {path}`")
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, deterministic: bool = True,
+            rng: np.random.Generator | None = None) -> np.ndarray:
+        """The tanh of the Gaussian's mean, or (deterministic False) a sample drawn with `rng`."""
+        x = torch.as_tensor(np.asarray(obs, np.float32))[None]
+        noise = None if deterministic else torch.from_numpy(
+            rng.standard_normal((1, self.actor["out_w"].shape[-1] // 2)).astype(np.float32))
+        return policy(self.actor, x, self.cfg, noise)[0][0].numpy()
+
+
+def train_expert(make_env, target: float, path: Path, seed: int = 0, max_steps: int = 500_000,
+                 eval_every: int = 5_000, eval_episodes: int = 10, confirm_episodes: int = 50,
+                 final_episodes: int = 20, work: Path = Path("runs/experts"),
+                 compile: bool = True) -> dict:
+    """Train SAC on a DMControl task until its deterministic return over `eval_episodes` reaches
+    `target` and, on `confirm_episodes` fresh episodes, still does (the best of many short
+    evaluations overstates a policy that sometimes falls); ship that actor to `path` (at
+    `max_steps`: the best by evaluation), evaluate it on `final_episodes` unseen episodes and
+    return the learning curve and those figures. make_env(seed) -> the task's environment, raw
+    observations, with an `act_dim`. A killed run resumes from work/.<task>.partial/ (its replay
+    buffer: not for git)."""
+    task, cfg = Path(path).stem, SACConfig.dmcontrol(**EXPERT_SAC, compile=compile, bf16=False)
+    partial = Path(work) / f".{task}.partial"
+    state_file, best_file = partial / "sac_state.pt", partial / f"{task}.pt"  # the best actor
+    state = read_state(state_file, cfg, max_steps) if state_file.exists() else None
+    best = {"return": -math.inf, "step": 0, "cpu_s": 0.0, "confirmations": []}
+    if state is not None:
+        best.update(state["best"])
+        print(f"{task}: resuming SAC at step {state['step']}", file=sys.stderr)
+    confirmations = best["confirmations"]   # [step, return on fresh episodes] of each try
+    cpu0 = time.process_time() - best["cpu_s"]      # CPU seconds, summed over resumed runs
+    prog = Progress(max_steps, f"expert {task}")
+    env, confirm_env = make_env(seed), make_env(seed + 30_000)
+
+    def on_eval(t, ret, agent):
+        partial.mkdir(parents=True, exist_ok=True)
+        if ret > best["return"]:
+            best.update({"return": ret, "step": t})
+            save_expert(best_file, agent)
+        if ret < target:
+            return False
+        confirmed = evaluate(agent, confirm_env, confirm_episodes)[0]
+        confirmations.append([t, confirmed])
+        if confirmed >= target:   # this actor ships
+            best.update({"return": ret, "step": t})
+            save_expert(best_file, agent)
+        return confirmed >= target
+
+    def on_checkpoint(s):
+        best["cpu_s"] = time.process_time() - cpu0
+        save_state(state_file, {**s, "best": dict(best)})   # serialised at once: copies suffice
+
+    res = train(env, max_steps, cfg, seed,
+                progress=lambda t, s: prog.update(t, f"return {s['return']:.0f}, best eval "
+                                                     f"{best['return']:.0f} (target {target:.0f})"),
+                eval_env=make_env(seed + 10_000), eval_every=eval_every,
+                eval_episodes=eval_episodes, state=state, checkpoint_every=50_000,
+                on_checkpoint=on_checkpoint, act_dim=env.act_dim, on_eval=on_eval)
+    cpu_s = time.process_time() - cpu0
+    # the shipped (fp16) actor, on episodes neither training nor its evaluations saw
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    os.replace(best_file, path)
+    expert, final_env = Expert(path, res["observations"].shape[1]), make_env(seed + 20_000)
+    returns = [evaluate(expert, final_env, 1)[0] for _ in range(final_episodes)]
+    shutil.rmtree(partial, ignore_errors=True)
+    return {"task": task, "seed": seed, "steps": int(res["state"]["step"]),
+            "best_eval_step": best["step"], "best_eval_return": best["return"],
+            "return_mean": float(np.mean(returns)), "return_std": float(np.std(returns)),
+            "confirmations": confirmations, "final_episodes": final_episodes, "target": target,
+            "cpu_s": round(cpu_s, 1), "sac": asdict(cfg), "eval_curve": res["curve"]}

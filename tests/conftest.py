@@ -13,7 +13,7 @@ if not os.environ.get("OMP_NUM_THREADS", "").isdigit():
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-import collect  # noqa: E402
+import plumbing  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -22,7 +22,7 @@ torch.set_num_threads(1)
 def fails_in_one_line(capfd):
     """check(script, args, msg, process=False): `python script args` ends with exit code 2 and one
     line on stderr that holds msg. process=False runs the script's main(args) in this process as
-    the script does (collect.run_main; stderr read from fd 2, so C libraries' output counts too):
+    the script does (plumbing.run_main; stderr read from fd 2, so C libraries' output counts too):
     the bad-input tables run one row as a process and the rest here, since a process per row,
     importing torch each time, cost a minute per table."""
     def check(script, args, msg, process=False):
@@ -35,7 +35,7 @@ def fails_in_one_line(capfd):
             main = importlib.import_module(script.removesuffix(".py")).main
             capfd.readouterr()
             with pytest.raises(SystemExit) as stop:
-                collect.run_main(lambda: main(args))
+                plumbing.run_main(lambda: main(args))
             code, err = stop.value.code, capfd.readouterr().err
         lines = err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and msg in lines[0], (args, err[-500:])

@@ -18,6 +18,7 @@ import torch
 import analyze
 import collect
 import model as M
+import plumbing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -392,9 +393,9 @@ def test_partial_corrupt_and_empty_folders(tmp_path, capsys):
     for line in ("missing: no pre-training runs", "missing: no single-task runs",
                  "missing: pre-training retention", "missing: no ablation runs"):
         assert any(x.startswith(line) for x in printed.splitlines()), line
-    with pytest.raises(collect.UserError, match="no such folder"):
+    with pytest.raises(plumbing.UserError, match="no such folder"):
         analyze.main(["--runs", str(tmp_path / "nope")])
-    with pytest.raises(collect.UserError, match="needs --data"):
+    with pytest.raises(plumbing.UserError, match="needs --data"):
         analyze.main(["--runs", str(empty), "--tsne-checkpoint", "x.pt"])
     script = [sys.executable, str(ROOT / "analyze.py"), "--runs"]
     r = subprocess.run(script + [str(empty), "--out", str(tmp_path / "r2")], capture_output=True,
@@ -414,7 +415,7 @@ def test_partial_corrupt_and_empty_folders(tmp_path, capsys):
     finetune_run(torn / "ft", "ft", {CW[0]: 0.5})
     lines = (torn / "ft" / "metrics.jsonl").read_text().splitlines()
     (torn / "ft" / "metrics.jsonl").write_text("\n".join(["{oops"] + lines))
-    with pytest.raises(collect.UserError, match="metrics.jsonl: corrupt JSON on line 1"):
+    with pytest.raises(plumbing.UserError, match="metrics.jsonl: corrupt JSON on line 1"):
         analyze.main(["--runs", str(torn), "--out", str(tmp_path / "r4")])
 
 
@@ -497,14 +498,6 @@ def test_committed_tables_are_what_analyze_makes(runs, tmp_path):
 
 # ---- the script's surface ------------------------------------------------------------------------
 
-def test_import_loads_no_training_stage():
-    code = ("import sys, analyze; "
-            "print(sorted(m for m in ('pretrain', 'finetune', 'continual') if m in sys.modules))")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                       cwd=ROOT)
-    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
-
-
 def test_help_shows_every_flag_with_its_default():
     r = subprocess.run([sys.executable, str(ROOT / "analyze.py"), "--help"], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
@@ -544,7 +537,7 @@ def test_tsne_writes_the_figure(tmp_path):
     x, labels = feats["state"]
     assert x.shape == (96, net.cfg.n_embd) and np.bincount(labels).tolist() == [32, 32, 32]
     for bad in ("7", "first"):
-        with pytest.raises(collect.UserError, match="tsne-layer"):
+        with pytest.raises(plumbing.UserError, match="tsne-layer"):
             analyze.main(args + ["--tsne-layer", bad])
 
 

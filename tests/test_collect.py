@@ -16,7 +16,11 @@ import pytest
 import torch
 
 import collect
-from collect import UserError
+import import_data
+import pretrain
+import sac
+from plumbing import UserError
+import plumbing
 
 ROOT = Path(__file__).resolve().parents[1]
 # The paper's table of DMControl state / action dims (appendix 'Environments').
@@ -29,8 +33,8 @@ PAPER_DMC_DIMS = {
 }
 
 
-def run_cli(*args, timeout=120):
-    return subprocess.run([sys.executable, str(ROOT / "collect.py"), *args], capture_output=True,
+def run_cli(*args, timeout=120, script="collect.py"):
+    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True,
                           text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -175,7 +179,7 @@ def test_corrupt_datasets_name_the_file(tmp_path):
     arr[5, 0] = np.nan
     np.save(path / "actions.npy", arr)
     meta = json.loads((path / "meta.json").read_text())
-    meta["sha256"]["actions.npy"] = collect.sha256(path / "actions.npy")
+    meta["sha256"]["actions.npy"] = plumbing.sha256(path / "actions.npy")
     (path / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(UserError, match="actions.npy: non-finite"):
         collect.load_dataset(path)
@@ -209,7 +213,7 @@ def test_import_the_authors_layouts(tmp_path):
     np.savez(src / "cartpole_balance.npz", observations=rng.normal(size=(2000, 5)),
              next_observations=rng.normal(size=(2000, 5)), actions=rng.uniform(-1, 1, (2000, 1)),
              rewards=rng.uniform(size=2000), dones=np.zeros(2000, bool))
-    collect.import_datasets(src, tmp_path / "data")
+    import_data.import_datasets(src, tmp_path / "data")
     ham = collect.load_dataset(tmp_path / "data" / "metaworld" / "hammer-v3")
     assert len(ham) == 600 and list(ham.episode_ends) == [200, 400, 600]
     np.testing.assert_array_equal(ham.actions[200:400], trajs[1]["actions"])
@@ -226,7 +230,7 @@ def test_normalized_score_uses_the_papers_constants():
     assert collect.normalized_score("cheetah_run", 3.207) == 0.0
     assert collect.normalized_score("walker-walk", 773.174) == pytest.approx(1.0)
     # every DMC score of every stage goes through it, whatever the dataset's own mean
-    assert collect.task_score("cheetah-run", {"return": 162.0, "normalized_score": 9.9}) == \
+    assert pretrain.task_score("cheetah-run", {"return": 162.0, "normalized_score": 9.9}) == \
         pytest.approx(0.494932, abs=1e-6)
     # beside it, labelled: by our own dataset's mean return (no scale at or below random)
     assert collect.own_data_score("cheetah-run", 162.0, {"return_mean": 162.0}) == 1.0
@@ -238,11 +242,12 @@ def test_pickle_needs_the_flag(tmp_path):
     src.mkdir()
     with open(src / "trajs.pkl", "wb") as f:
         pickle.dump(_trajectories("push", 2, 200, 39, 4), f)
-    r = run_cli("--import", str(tmp_path), "--out", str(tmp_path / "data"))
+    r = run_cli(str(tmp_path), "--out", str(tmp_path / "data"), script="import_data.py")
     assert r.returncode == 2 and "--allow-pickle" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "data" / "metaworld" / "push-v3").exists()
-    r = run_cli("--import", str(tmp_path), "--out", str(tmp_path / "data"), "--allow-pickle")
+    r = run_cli(str(tmp_path), "--out", str(tmp_path / "data"), "--allow-pickle",
+                script="import_data.py")
     assert r.returncode == 0, r.stderr
     assert len(collect.load_dataset(tmp_path / "data" / "metaworld" / "push-v3")) == 400
 
@@ -289,7 +294,6 @@ def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
         (["--tasks", "reach", "--preset", "huge", "--out", out], "invalid choice: 'huge'"),
         (["--tasks", "reach", "--out", str(file)], "is a file, not a folder"),
         (["--tasks", "reach", "--out", str(file / "data")], f"{file} is a file, not a folder"),
-        (["--import", str(tmp_path / "src"), "--out", str(file)], "is a file, not a folder"),
         (["--tasks", "hamer", "--out", out], "valid tasks"),
         (["--suite", "mt41", "--out", out], "valid suites"),
         (["--out", out], "give exactly one of --suite and --tasks"),
@@ -305,8 +309,6 @@ def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
         (["--suite", "cw10+mt50", "--out", out], "names faucet-close-v3, hammer-v3"),
         (["--check", "--out", str(tmp_path / "nothing")], "no datasets found"),
         (["--check", "--out", str(tmp_path / "data")], "observations.npy: unreadable or truncated"),
-        (["--import", str(tmp_path / "missing"), "--out", out], "no such file"),
-        (["--import", str(tmp_path / "src"), "--out", out], "0.npz: unreadable"),
         ([*sac, "--out", str(tmp_path / "torn")], "unreadable SAC resume state"),
         ([*sac, "--preset", "paper", "--out", str(tmp_path / "small")],
          "saved by a run with other settings (hidden=256, now 1024)"),
@@ -321,6 +323,10 @@ def test_cli_bad_input_is_one_line(tmp_path, fails_in_one_line):
         cases.append((["--tasks", "reach", "--out", str(read_only / "data")], "is not writable"))
     for i, (args, msg) in enumerate(cases):
         fails_in_one_line("collect.py", args, msg, process=i == 0)
+    for args, msg in (([tmp_path / "src", "--out", file], "is a file, not a folder"),
+                      ([tmp_path / "missing", "--out", out], "no such file"),
+                      ([tmp_path / "src", "--out", out], "0.npz: unreadable")):
+        fails_in_one_line("import_data.py", args, msg)
     assert not (tmp_path / "out").exists() and file.read_text() == "not a folder"
 
 
@@ -348,7 +354,7 @@ def test_collect_keeps_live_tmp_folders_and_check_ignores_them(tmp_path):
 def test_flags_have_help_and_defaults_and_out_follows_preset(tmp_path, monkeypatch):
     """--preset means what it means in the other stages: default small, data in data/<preset>."""
     p = collect.make_parser()
-    shown = collect.HelpFormatter("collect.py")
+    shown = plumbing.HelpFormatter("collect.py")
     for action in p._actions:
         assert action.help, action.option_strings
         if action.default is not None and action.dest != "help":
@@ -416,7 +422,7 @@ def test_expert_dataset_is_well_above_random():
     returns = collect.episode_stats(data["rewards"], data["episode_ends"])
     random, data_mean = collect.DMC_RANDOM_AND_DATA_MEAN["cartpole-balance"]
     assert len(returns) == 2 and returns.min() > random + 0.8 * (data_mean - random)
-    assert info["expert_sha256"] == collect.sha256(collect.expert_path("cartpole-balance"))
+    assert info["expert_sha256"] == plumbing.sha256(collect.expert_path("cartpole-balance"))
 
 
 def test_shipped_files_match_the_readme():
@@ -429,7 +435,7 @@ def test_shipped_files_match_the_readme():
                      for p in [*root.glob("experts/*.pt"), *root.glob("results/*/model.pt")])
     assert sorted(listed) == shipped
     for name, digest in listed.items():
-        assert collect.sha256(root / name) == digest, name
+        assert plumbing.sha256(root / name) == digest, name
 
 
 @pytest.mark.parametrize("task", ["faucet-close-v3", "peg-unplug-side-v3"])
@@ -495,17 +501,18 @@ def test_an_expert_ships_only_once_fresh_episodes_confirm_its_evaluation(tmp_pat
     episodes, confirms it (the best of many short evaluations overstates a policy that sometimes
     falls). A target below every return: the first evaluation stops the run once confirmed; above
     every return: no confirmation is tried and the run goes to --steps, shipping its best actor."""
-    monkeypatch.setattr(collect, "EXPERT_SAC", dict(hidden=32, n_hidden=2))   # seconds, not hours
+    monkeypatch.setattr(sac, "EXPERT_SAC", dict(hidden=32, n_hidden=2))   # seconds, not hours
     for target in (-1.0, 1e9):
         monkeypatch.setattr(collect, "expert_target", lambda task: target)
         root = tmp_path / f"experts{target:g}"
-        info = collect.train_expert("pendulum-swingup", max_steps=3000, eval_every=1000,
-                                    eval_episodes=1, confirm_episodes=1, final_episodes=1,
-                                    root=root, work=tmp_path / "work", compile=False)
+        info = collect.ship_expert("pendulum-swingup", max_steps=3000, eval_every=1000,
+                                   eval_episodes=1, confirm_episodes=1, final_episodes=1,
+                                   root=root, work=tmp_path / "work", compile=False)
         if target < 0:
             assert len(info["confirmations"]) == 1 and info["steps"] <= 2000
             assert info["best_eval_step"] == info["confirmations"][0][0] == 1000
         else:
             assert info["confirmations"] == [] and info["steps"] == 3000
-        assert collect.Expert("pendulum-swingup", root).act(np.zeros(3, np.float32)).shape == (1,)
+        expert = collect.load_expert("pendulum-swingup", root)
+        assert expert.act(np.zeros(3, np.float32)).shape == (1,)
         assert not (tmp_path / "work" / ".pendulum-swingup.partial").exists()

@@ -13,6 +13,7 @@ import torch
 import analyze
 import collect
 import continual
+import plumbing
 import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ def test_one_optimizer_across_the_sequence(base, tmp_path):
         drift = analyze.modulator_drift(out)
         assert [d["key"] for d in drift] == [0] and drift[0]["norm"] > 0
         assert (drift[0]["drift next"] == 0) == reset and drift[0]["drift end"] >= 0
-    with pytest.raises(collect.UserError, match="state.pt of two finished tasks"):
+    with pytest.raises(plumbing.UserError, match="state.pt of two finished tasks"):
         analyze.modulator_drift(tmp_path)
     opt = torch.load(tmp_path / "False" / f"02-{SEQ[1]}" / "optimizer.pt", weights_only=True)
     assert {float(v["step"]) for v in opt["state"].values()} == {8.0}   # 2 tasks x 4 steps
@@ -113,8 +114,15 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
         acting = res["keys"][SEQ[i]]["acting"]
         assert acting and sum(acting.values()) == pytest.approx(1, abs=0.01)
         assert set(map(int, acting)) <= set(range(6))
+        # the routing: the share of task i's acting steps on its training keys, after each task
+        for row in range(2):
+            ev = json.loads((tmp_path / f"{row + 1:02d}-{SEQ[row]}" / "metrics.jsonl").read_text()
+                            .splitlines()[-1])["tasks"][SEQ[i]]
+            want = sum(v for k, v in ev["keys"].items() if k in done["keys_trained"])
+            assert res["own_keys"][row][i] == (pytest.approx(want) if i <= row else None)
     err = capsys.readouterr().err
     assert f"keys of {SEQ[0]}: training " in err and "; acting " in err
+    assert "of its steps on its keys" in err and "of its acting steps on its keys" in err
     # L2M on Meta-World: 5e-5 (appendix) x 20
     assert json.loads((tmp_path / "config.json").read_text())["lr"] == pytest.approx(1e-3)
     assert res["lr"] == pytest.approx(1e-3) and "lr 0.001 ->" in err
@@ -296,9 +304,9 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
     done = tmp_path / "+".join(SEQ) / "ft" / "results.json"
     stamp = done.stat().st_mtime_ns
     # the folder says what the run computed in: the --bf16 flag asks, the hardware decides
-    config = collect.read_json(done.parent / "config.json")
+    config = plumbing.read_json(done.parent / "config.json")
     assert config["bf16"] is (config["settings"]["bf16"]
-                              and collect.bf16_available(torch.device("cpu")))
+                              and plumbing.bf16_available(torch.device("cpu")))
     r = cli(*cli_args(base, tmp_path, "ft"), timeout=300)
     assert r.returncode == 0 and "complete" in r.stderr and done.stat().st_mtime_ns == stamp
     for extra, flag in ((["--steps", 41], "--steps 40 there, 41 here"),
@@ -312,13 +320,13 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
 
 def test_atomic_write_keeps_the_old_file_when_a_write_dies(tmp_path):
     path = tmp_path / "state.pt"
-    collect.atomic_write(path, lambda tmp: torch.save({"a": torch.ones(2)}, tmp))
+    plumbing.atomic_write(path, lambda tmp: torch.save({"a": torch.ones(2)}, tmp))
 
     def dies(tmp):
         Path(tmp).write_bytes(b"half a checkp")
         raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        collect.atomic_write(path, dies)
+        plumbing.atomic_write(path, dies)
     assert torch.equal(torch.load(path, weights_only=True)["a"], torch.ones(2))
     assert [p.name for p in tmp_path.iterdir()] == ["state.pt"]  # no temporary file left behind
 

@@ -13,6 +13,7 @@ import torch
 import collect
 import finetune
 import model as M
+import plumbing
 import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,7 +179,7 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
             ("lora", dataclasses.replace(cfg, steps=3), ckpt, "--steps 2 there, 3 here"),
             ("lora", cfg, other, "--pretrained: another base checkpoint there"),
             ("ia3", cfg, ckpt, "method lora there, ia3 here")):
-        with pytest.raises(collect.UserError, match=what):
+        with pytest.raises(plumbing.UserError, match=what):
             finetune.run(method, ["hammer-v3"], c, str(base_ckpt), str(data), out)
     assert (out / "finetuned.pt").stat().st_mtime_ns == stamp
     config = json.loads((out / "config.json").read_text())
@@ -187,7 +188,7 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
     del config["settings"]["lr_schedule"]
     (out / "config.json").write_text(json.dumps(config))
     assert finetune.run("lora", ["hammer-v3"], cfg, str(ckpt), str(data), out) == first
-    with pytest.raises(collect.UserError, match="--lr-schedule constant there, cosine here"):
+    with pytest.raises(plumbing.UserError, match="--lr-schedule constant there, cosine here"):
         finetune.run("lora", ["hammer-v3"], dataclasses.replace(cfg, lr_schedule="cosine"),
                      str(ckpt), str(data), out)
 
@@ -220,7 +221,7 @@ def test_lr_schedule_constant_or_cosine(base, tmp_path):
         cfg = finetune.FinetuneConfig(steps=20, batch_size=8, eval_every=0, eval_episodes=0,
                                       bf16=False, lr=1e-3, lr_schedule=schedule)
         finetune.run("ft", ["hammer-v3"], cfg, str(ckpt), str(data), tmp_path / schedule)
-        rows = collect.read_jsonl(tmp_path / schedule / "metrics.jsonl")
+        rows = plumbing.read_jsonl(tmp_path / schedule / "metrics.jsonl")
         logged[schedule] = [r["lr"] for r in rows if "lr" in r]
     assert logged["constant"] == pytest.approx([1e-3] * 20)
     cosine = logged["cosine"]
@@ -236,7 +237,7 @@ def test_finetuned_checkpoint_refuses_another_base(base, tmp_path):
     ck = torch.load(ckpt, weights_only=True)
     ck["model"] = {k: v + 1 for k, v in ck["model"].items()}
     torch.save(ck, other)
-    with pytest.raises(collect.UserError, match="fine-tuned from a checkpoint with sha256"):
+    with pytest.raises(plumbing.UserError, match="fine-tuned from a checkpoint with sha256"):
         finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt", pretrained=other)
     finetune.load_finetuned(tmp_path / "lora" / "finetuned.pt")  # its own base loads
 
@@ -250,7 +251,7 @@ def test_multi_task_baselines_train_on_all_tasks(base, tmp_path, method):
     cfg = finetune.FinetuneConfig(steps=8, batch_size=8, eval_every=4, eval_episodes=1, bf16=False)
     res = finetune.run(method, ["hammer-v3", "pendulum-swingup"], cfg, str(ckpt), str(data),
                        tmp_path)
-    ev = collect.last_evaluation(tmp_path)
+    ev = pretrain.last_evaluation(tmp_path)
     assert set(ev["tasks"]) == {"hammer-v3", "pendulum-swingup"}
     assert res["trainable_fraction"] == 1.0
     lines = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -288,5 +289,5 @@ def test_shipped_weights_are_the_default_base(base, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # no runs/small/pretrain/ckpt.pt here
     assert finetune.stage_paths(args, "finetune")[0] == str(shipped)
     args.preset = "tiny"  # nothing ships for tiny: the one-line message that names the command
-    with pytest.raises(collect.UserError, match="no pre-trained checkpoint"):
+    with pytest.raises(plumbing.UserError, match="no pre-trained checkpoint"):
         finetune.stage_paths(args, "finetune")

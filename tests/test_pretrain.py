@@ -15,6 +15,7 @@ import pytest
 import torch
 
 import collect
+import plumbing
 import pretrain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -165,7 +166,7 @@ def test_tiny_preset_end_to_end(data, tmp_path):
     assert all({"lr", "tokens_per_s", "grad_norm"} <= x.keys() for x in train)
     # starts near uniform over 64 bins, learns
     assert train[-1]["loss"] < train[0]["loss"] < np.log(64) + 0.1
-    ev = collect.last_evaluation(tmp_path)
+    ev = pretrain.last_evaluation(tmp_path)
     assert ev["step"] == 40 and set(ev["tasks"]) == set(TASKS.split(","))
     assert ("success_rate" in ev["tasks"]["reach-v3"]
             and "normalized_score" in ev["tasks"]["point_mass-easy"])
@@ -230,6 +231,34 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
     np.testing.assert_allclose(list(b.values()), list(a.values()), rtol=0, atol=1e-6)
 
 
+def test_a_compact_checkpoint_continues_the_run(data, tmp_path):
+    """resume.pt (compact_checkpoint: bf16 weights and AdamW moments, for git) continues a run
+    whose ckpt.pt is gone, from its step, to losses close to the uninterrupted run's."""
+    args = [*FAST, "--steps", "40", "--ckpt-every", "10", "--data", data]
+    assert cli(*args, "--out", tmp_path / "ref").returncode == 0
+    out = tmp_path / "moved"
+    p = subprocess.Popen([sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out",
+                          str(out)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    deadline = time.time() + 90
+    while time.time() < deadline and p.poll() is None and not (out / "ckpt.pt").exists():
+        time.sleep(0.01)
+    p.send_signal(signal.SIGTERM)   # checkpoints the step it stops at
+    p.wait(timeout=60)
+    step = torch.load(out / "ckpt.pt", weights_only=True)["step"]
+    assert 10 <= step < 40
+    pretrain.compact_checkpoint(out / "ckpt.pt", out / "resume.pt")
+    assert (out / "resume.pt").stat().st_size < 0.6 * (out / "ckpt.pt").stat().st_size
+    (out / "ckpt.pt").unlink()   # another machine: only the committed files
+    r = cli(*args, "--out", out, "--resume")
+    assert r.returncode == 0, r.stderr
+    a, b = losses(tmp_path / "ref"), losses(out)
+    assert list(b) == list(a) == list(range(1, 41))
+    np.testing.assert_allclose([b[s] for s in range(step + 1, 41)],
+                               [a[s] for s in range(step + 1, 41)], rtol=0.05)
+    assert any(b[s] != a[s] for s in range(step + 1, 41))   # bf16 rounded it: not exact
+
+
 def test_two_processes_match_one(data, tmp_path):
     """torchrun with 2 gloo processes x 2 accumulation steps = 1 process, the same global batch."""
     args = [*FAST, "--steps", "6", "--dropout", "0", "--history-drop", "0", "--no-bf16",
@@ -243,7 +272,7 @@ def test_two_processes_match_one(data, tmp_path):
     a, b = losses(tmp_path / "one"), losses(tmp_path / "two")
     assert list(a) == list(b) == list(range(1, 7))
     np.testing.assert_allclose(list(b.values()), list(a.values()), rtol=0, atol=1e-5)
-    assert collect.last_evaluation(tmp_path / "two")["step"] == 6  # rank 0 evaluated
+    assert pretrain.last_evaluation(tmp_path / "two")["step"] == 6  # rank 0 evaluated
 
 
 def test_default_data_folder_collects_missing_tasks(tmp_path, monkeypatch, capsys):
@@ -251,7 +280,7 @@ def test_default_data_folder_collects_missing_tasks(tmp_path, monkeypatch, capsy
     command needs no other); any other folder still names the command and writes nothing."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.setitem(collect.EPISODES, "metaworld", 2)   # 400 transitions: seconds, not minutes
-    with pytest.raises(collect.UserError, match="no dataset for 1 of 1 tasks"):
+    with pytest.raises(plumbing.UserError, match="no dataset for 1 of 1 tasks"):
         pretrain.load_datasets(["reach-v3"], "elsewhere", "tiny")
     assert not (tmp_path / "elsewhere").exists()
     datasets = pretrain.load_datasets(["reach-v3"], "data/tiny", "tiny")
@@ -307,7 +336,7 @@ def test_bad_input_table(data, tmp_path, fails_in_one_line):
         ([*ok, "--eval-every=-5"], "--eval-every must be at least 0"),
         ([*ok, "--context", 0], "--context must be at least 1"),
         ([*ok, "--dropout=-0.1"], "--dropout must be at least 0.0"),
-        ([*ok, "--model-size", "1B"], "argument --model-size: invalid choice"),
+        ([*ok, "--model-size", "1B"], "unknown model size '1B'; choose one of tiny"),
         ([*ok, "--steps", "ten"], "argument --steps: invalid int value"),
         ([*ok, "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
         ([*ok, "--tasks", "reach,nope"], "unknown task 'nope'"),

@@ -12,6 +12,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import collect
+import plumbing
 import sac as S
 
 
@@ -290,7 +291,7 @@ def test_collect_resumes_exactly_from_a_checkpoint(bf16):
     full = S.train(ToyEnv(0), 600, cfg, seed=3, act_dim=1)
     saved = []
     S.train(ToyEnv(0), 600, cfg, seed=3, act_dim=1, checkpoint_every=200,
-                  on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
+            on_checkpoint=lambda st: saved.append(copy.deepcopy(st)))
     assert saved and all(st["step"] == st["episode_ends"][-1] for st in saved)
     state = saved[0]
     # the environment's RNG comes from the state, not from ToyEnv(123)
@@ -322,7 +323,7 @@ def test_collect_sac_resumes_a_real_task_exactly(tmp_path):
     assert list(first["episode_ends"]) == [1000, 1100]
     assert info["collector"] == "sac" and info["sac"]["hidden"] == 256 and info["updates"] == 1000
     # bf16 (the default) only where the CPU has it natively: emulated it is slower than fp32
-    assert info["sac"]["bf16"] is collect.bf16_available(torch.device("cpu"))
+    assert info["sac"]["bf16"] is plumbing.bf16_available(torch.device("cpu"))
     assert [c["step"] for c in info["eval_curve"]] == [1000]
 
 
@@ -348,7 +349,7 @@ def test_a_diverged_actor_ends_the_run_with_one_message(capsys):
     state = saved[0]
     state["agent"]["actor"]["in_w"].fill_(float("nan"))
     with pytest.raises(SystemExit) as stop:
-        collect.run_main(lambda: S.train(ToyEnv(0), 400, cfg, seed=0, act_dim=1, state=state))
+        plumbing.run_main(lambda: S.train(ToyEnv(0), 400, cfg, seed=0, act_dim=1, state=state))
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1
     assert err.startswith(f"error: SAC diverged: its action after {state['step']} steps is not")
@@ -356,7 +357,7 @@ def test_a_diverged_actor_ends_the_run_with_one_message(capsys):
 
 def test_eval_every_zero_means_no_evaluation():
     out = S.train(ToyEnv(0), 200, S.SACConfig(**SMALL), seed=0, act_dim=1,
-                        eval_env=ToyEnv(1), eval_every=0)
+                  eval_env=ToyEnv(1), eval_every=0)
     assert out["curve"] == [] and len(out["rewards"]) == 200
 
 
@@ -367,14 +368,14 @@ def test_sac_resume_state_problems_are_one_user_error(tmp_path):
     path = tmp_path / ".cheetah-run.partial" / "sac_state.pt"
     path.parent.mkdir()
     path.write_bytes(b"not a checkpoint")
-    with pytest.raises(collect.UserError, match="unreadable SAC resume state .*delete "
+    with pytest.raises(plumbing.UserError, match="unreadable SAC resume state .*delete "
                        + re.escape(str(path.parent))) as e:
-        collect.read_sac_state(path, cfg, 1000)
+        S.read_state(path, cfg, 1000)
     assert "weights_only" not in str(e.value)
     torch.save({"step": 500, "agent": {"config": dataclasses.asdict(cfg)}}, path)
     speed_only = dataclasses.replace(cfg, compile=False, bf16=False, threads=2)
-    assert collect.read_sac_state(path, speed_only, 1000)["step"] == 500   # speed knobs may change
-    with pytest.raises(collect.UserError, match=r"other settings \(hidden=256, now 1024\)"):
-        collect.read_sac_state(path, S.SACConfig.dmcontrol(), 1000)
-    with pytest.raises(collect.UserError, match="at step 500, past --steps 400"):
-        collect.read_sac_state(path, cfg, 400)
+    assert S.read_state(path, speed_only, 1000)["step"] == 500   # speed knobs may change
+    with pytest.raises(plumbing.UserError, match=r"other settings \(hidden=256, now 1024\)"):
+        S.read_state(path, S.SACConfig.dmcontrol(), 1000)
+    with pytest.raises(plumbing.UserError, match="at step 500, past --steps 400"):
+        S.read_state(path, cfg, 400)

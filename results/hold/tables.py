@@ -15,13 +15,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import collect  # noqa: E402
 import model as M  # noqa: E402
+import pretrain  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 CW10 = collect.SUITES["cw10"]
 
 
 def last(run: Path) -> dict | None:
-    ev = collect.last_evaluation(run) if (run / "results.json").exists() else None
+    ev = pretrain.last_evaluation(run) if (run / "results.json").exists() else None
     return next(iter(ev["tasks"].values())) if ev else None
 
 

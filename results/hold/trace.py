@@ -17,6 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import collect  # noqa: E402
 import finetune  # noqa: E402
+import plumbing  # noqa: E402
 import pretrain  # noqa: E402
 
 
@@ -61,7 +62,7 @@ def main():
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--data", default="data/small")
     args = p.parse_args()
-    cfg = collect.read_json(Path(args.run) / "config.json")
+    cfg = plumbing.read_json(Path(args.run) / "config.json")
     task = cfg["tasks"][0]
     spec = collect.task_spec(task)
     data = collect.load_dataset(Path(args.data) / spec.domain / spec.name)
