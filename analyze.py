@@ -507,14 +507,19 @@ def fmt(x) -> str:
     return str(x)
 
 
+def markdown(rows: list[dict]) -> list[str]:
+    """The lines of a Markdown table, one row a dict (its keys: the columns)."""
+    columns = list(rows[0])
+    return (["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+            + ["| " + " | ".join(fmt(row[c]) for c in columns) + " |" for row in rows])
+
+
 def write_table(out: Path, name: str, rows: list[dict], note: str, written: list) -> None:
     if not rows:
         return
     out.mkdir(parents=True, exist_ok=True)
     columns = list(rows[0])
-    md = [note, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    md += ["| " + " | ".join(fmt(row[c]) for c in columns) + " |" for row in rows]
-    (out / f"{name}.md").write_text("\n".join(md) + "\n")
+    (out / f"{name}.md").write_text("\n".join([note, "", *markdown(rows)]) + "\n")
     is_ci = {c: any(isinstance(row[c], CI) for row in rows) for c in columns}
     header = [h for c in columns for h in ([c, f"{c} low", f"{c} high"] if is_ci[c] else [c])]
     with open(out / f"{name}.csv", "w", newline="") as f:
@@ -1125,6 +1130,56 @@ def report_collection(data: Path, out: Path, written: list, notes: list) -> None
                 "during training (collect.py --policy sac).", written)
 
 
+@torch.no_grad()
+def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[dict]:
+    """Why an L2M run acts with keys other than those a task trained (KeyPool.select: training
+    divides the similarity by the earlier tasks' counts, acting takes the most similar key of
+    all). At the end of each task i (its state.pt): the cosine between task i's mean query on its
+    data and its top training key, and the best other key; the share of data windows and of
+    acting steps whose most similar key is one it trained (acting: task i's episodes of the run's
+    own evaluation after task i, the same seeds); and how far the acting queries lie from the
+    data's. Reads the run's state.pt files, which are not committed: a run of your own, with its
+    datasets under `data`."""
+    cfg = plumbing.read_json(run / "config.json")
+    tasks, settings = cfg["tasks"], continual.ContinualConfig(**cfg["settings"])
+    net = pretrain.load_pretrained(cfg["pretrained"]["path"])
+    identity = settings.identity_keys if cfg["method"] == "l2m" else 0
+    pool = continual.prepare(cfg["method"], net, settings, tasks, identity)
+    datasets, rng = task_datasets(data, tasks), np.random.default_rng(seed)
+    if getattr(pool, "keys", None) is None or len(datasets) < len(tasks):
+        raise plumbing.UserError(f"{run}: needs an L2M run (keys) and its datasets under {data}")
+    unit = lambda x: torch.nn.functional.normalize(x.float(), dim=-1)
+    rows = []
+    for i, task in enumerate(tasks):
+        sub = continual.task_folder(run, i, task)
+        net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
+        net.eval()
+        trained = [int(k) for k in plumbing.read_json(sub / "done.json")["keys_trained"]]
+        keys = unit(pool.keys)
+        q_data = unit(pool.query(net, windows(datasets[task], n_windows, net.cfg.context, rng)))
+        acting = []   # the queries of task i's rollouts
+
+        def record(model, batch, task_index):
+            acting.append(unit(pool.query(model, batch)))
+            return pool(model, batch, task_index)
+        # VecEnv seeds environment j with seed + j: task i's come after i tasks' episodes
+        first = settings.seed + pretrain.EVAL_SEED_OFFSET + i * settings.eval_episodes
+        pretrain.evaluate(net, [task], datasets, settings.eval_episodes, first, method=record,
+                          label=f"routing {task}")
+        q_act = torch.cat(acting)
+        mean = unit(q_data.mean(0))
+        sims = keys @ mean
+        others = [k for k in range(len(keys)) if k not in trained]
+        best = max(others, key=lambda k: float(sims[k]))
+        own = lambda q: float(torch.isin((q @ keys.T).argmax(1), torch.tensor(trained)).float()
+                              .mean())
+        rows.append({"task": task, "top key": trained[0], "cos to it": float(sims[trained[0]]),
+                     "best other key": best, "cos to that": float(sims[best]),
+                     "data on own keys": own(q_data), "acting on own keys": own(q_act),
+                     "cos acting mean, data mean": float(unit(q_act.mean(0)) @ mean)})
+    return rows
+
+
 def main(argv=None):
     p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -1147,7 +1202,17 @@ def main(argv=None):
     p.add_argument("--drift", nargs="+", default=None, metavar="RUN",
                    help="only print how far each task's modulator moved after its task, for these "
                    "continual L2M run folders (their state.pt files)")
+    p.add_argument("--routing", nargs="+", default=None, metavar="RUN",
+                   help="only print, for these continual L2M run folders (their state.pt files; "
+                   "needs --data), why acting selects other keys than training (see `routing`)")
     args = p.parse_args(argv)
+    if args.routing:
+        if not args.data:
+            raise plumbing.UserError("--routing needs --data, the run's datasets")
+        for run in map(Path, args.routing):
+            rows = routing(run, Path(args.data), seed=args.seed)
+            print(f"{run}\n" + "\n".join(markdown(rows)))
+        return
     if args.drift:
         for run in map(Path, args.drift):
             print(f"{run}\n| task | key (share) | norm of A B | drift, next task | drift, end |")

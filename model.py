@@ -160,7 +160,7 @@ class Attention(nn.Module):
         # a single new token sees everything, and without earlier keys is_causal is the fast path
         causal = torch.ones(L, S, dtype=torch.bool, device=x.device).tril(S - L)
         if torch.is_grad_enabled():
-            # training: attention written out. On a CPU its backward is ~10x faster than SDPA's
+            # training: attention written out. On a CPU its backward is far faster than SDPA's
             # (the flash kernel's), and it takes the dropout on the probabilities with our mask
             att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(q.shape[-1]))
             if hide is not None:  # earlier keys (prefixes) are never hidden

@@ -122,6 +122,13 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
             assert res["own_keys"][row][i] == (pytest.approx(want) if i <= row else None)
     err = capsys.readouterr().err
     assert f"keys of {SEQ[0]}: training " in err and "; acting " in err
+    # analyze --routing replays each task's acting episodes: its share on own keys is the run's
+    for i, row in enumerate(analyze.routing(tmp_path, data, n_windows=32)):
+        trained = json.loads((tmp_path / f"{i + 1:02d}-{SEQ[i]}" / "done.json").read_text())
+        assert row["top key"] == int(next(iter(trained["keys_trained"])))
+        assert row["best other key"] not in map(int, trained["keys_trained"])
+        assert row["acting on own keys"] == pytest.approx(res["own_keys"][i][i], abs=0.02)
+        assert -1 <= row["cos to that"] <= 1 and 0 <= row["data on own keys"] <= 1
     assert "of its steps on its keys" in err and "of its acting steps on its keys" in err
     # L2M on Meta-World: 5e-5 (appendix) x 20
     assert json.loads((tmp_path / "config.json").read_text())["lr"] == pytest.approx(1e-3)
