@@ -103,7 +103,6 @@ PRESETS = {
                   lr_schedule="cosine"),
     "paper": dict(),
 }
-MODEL_SIZE = {"tiny": "tiny", "small": "small", "paper": "40M"}   # for --count-params
 
 
 LR_SCHEDULES = ("constant", "cosine")
@@ -366,7 +365,9 @@ def main(argv=None):
     cfg = plumbing.make_config(FinetuneConfig, args, PRESETS[args.preset])
     if args.count_params:
         for m in methods:
-            print(json.dumps(count_params(m, cfg, MODEL_SIZE[args.preset])))
+            size = pretrain.PRESETS[args.preset].get("model_size",
+                                                     pretrain.PretrainConfig.model_size)
+            print(json.dumps(count_params(m, cfg, size)))
         return
     tasks = collect.resolve_tasks(args.suite, args.tasks)
     pretrained, data, root = stage_paths(args, "finetune")

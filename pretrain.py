@@ -109,11 +109,12 @@ PRESETS = {
     "tiny": dict(model_size="tiny", steps=300, batch_size=64, lr=1e-3, warmup_steps=30,
                  eval_every=0, eval_episodes=1, log_every=10, ckpt_every=100, threads=1,
                  state_norm=True, history_drop=0.5),
-    # about an hour for MT40+DMC10 on one CPU core. Three departures from the paper that make a
-    # small model learn far more per CPU-second (bench.py --only learn): standardised states,
-    # history dropout 0.5, no dropout; and a 10x higher lr for 0.57M parameters
-    "small": dict(model_size="small", steps=24_000, batch_size=128, lr=1e-3, warmup_steps=1000,
-                  dropout=0.0, state_norm=True, history_drop=0.5, eval_every=12_000,
+    # about 10 hours on 2 CPU cores (torchrun --nproc_per_node 2): 4 x 128 learned most per
+    # CPU-hour of the sizes results/sweep tried. Three departures from the paper that make a small
+    # model learn far more per CPU-second (bench.py --only learn): standardised states, history
+    # dropout 0.5, no dropout; and a 10x higher lr for 1M parameters
+    "small": dict(model_size="4x128", steps=300_000, batch_size=128, lr=1e-3, warmup_steps=1000,
+                  dropout=0.0, state_norm=True, history_drop=0.5, eval_every=50_000,
                   eval_episodes=10, log_every=100, ckpt_every=1000, threads=1),
     # the paper: 40M parameters, batch 1024, 1M updates (4 A100s for ~1.5 days)
     "paper": dict(),
@@ -538,8 +539,8 @@ class Metrics:
 
     def __init__(self, path: Path, cfg: TrainConfig, tokens_per_step: int, rank: int):
         self.path, self.cfg, self.tokens_per_step, self.rank = path, cfg, tokens_per_step, rank
-        self.progress = plumbing.Progress(cfg.steps, f"train {path.parent.name}") if rank == 0 \
-            else None
+        self.progress = (plumbing.Progress(cfg.steps, f"train {path.parent.name}")
+                         if rank == 0 else None)
         self.loss, self.steps, self.t = 0.0, 0, time.time()
 
     def write(self, entry: dict) -> None:
@@ -761,7 +762,7 @@ def parse_config(argv=None) -> tuple[PretrainConfig, TrainConfig, argparse.Names
     Every PretrainConfig and TrainConfig field is a --flag."""
     p = plumbing.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=plumbing.HelpFormatter)
-    plumbing.add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~1 h on one CPU core; "
+    plumbing.add_preset_flag(p, PRESETS, "tiny: seconds, for tests; small: ~10 h on 2 CPU cores; "
                              "paper: the paper's settings (the dataclass defaults)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/ckpt.pt if it exists")
     plumbing.add_config_flags(p, PretrainConfig, PRESETS, types={"model_size": model_size},

@@ -27,7 +27,11 @@ esac
 
 step "2/5 pre-training on MT40 + DMC10"
 resume=(); [ -f "runs/$preset/pretrain/ckpt.pt" ] && resume=(--resume)
-python pretrain.py --preset "$preset" "${resume[@]}"
+if [ "$preset" = small ]; then   # the small base trains on both cores
+  torchrun --standalone --nproc_per_node 2 pretrain.py --preset small "${resume[@]}"
+else
+  python pretrain.py --preset "$preset" "${resume[@]}"
+fi
 
 case "$preset" in
   tiny)

@@ -73,7 +73,7 @@ def test_config_layers_and_even_batches(data):
     assert paper == ("40M", 1024, 1_000_000, 1e-4, 4000, 0.25, 0.2)
     assert (run.data, run.out) == ("data/paper", "runs/paper/pretrain")
     run, loop, _ = pretrain.parse_config([])  # the default preset of every stage: small
-    assert (run.model_size, run.data, run.out) == ("small", "data/small", "runs/small/pretrain")
+    assert (run.model_size, run.data, run.out) == ("4x128", "data/small", "runs/small/pretrain")
     run, loop, _ = pretrain.parse_config(["--preset", "tiny", "--steps", "7", "--no-bf16",
                                           "--tasks", "reach"])
     assert ((run.model_size, loop.steps, loop.batch_size, loop.bf16, run.suite)

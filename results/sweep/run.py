@@ -1,6 +1,6 @@
-"""The base's learning per CPU-hour (issue: a base that knows its 80 tasks): three sizes x two
-batch sizes, each arm trained for the same half CPU-hour and evaluated on all 80 tasks after each
-eighth of an hour (3 episodes a task; the cosine schedule spans the whole half hour).
+"""The base's learning per CPU-hour: three sizes at batch 128 and the smallest at batch 512, each
+arm trained for the same half CPU-hour and evaluated on all 50 pre-training tasks after each
+quarter of it (3 episodes a task; the cosine schedule spans the whole half hour).
 
     python results/sweep/run.py [--code DIR] [--jobs 2]
 
@@ -23,9 +23,10 @@ ROOT = HERE.parents[1]
 BUDGET_S = 1800          # one arm's training: half a CPU-hour
 # single-thread updates/s (bf16 autocast on AVX512-BF16, no AMX), measured alone
 RATE = {("2x128", 128): 15.16, ("2x128", 512): 3.338, ("4x128", 128): 8.211,
-        ("4x128", 512): 1.848, ("4x256", 128): 2.774, ("4x256", 512): 0.626}
-ORDER = [("2x128", 128), ("4x128", 128), ("4x256", 128), ("2x128", 512), ("4x128", 512),
-         ("4x256", 512)]
+        ("4x256", 128): 2.774}   # 4x128 and 4x256 at 512: 1.848 and 0.626
+# batch 512 at the larger sizes was not run: at 2x128 it scored below 128 on MT40 at every quarter,
+# and a 4x256 arm would get 1,120 updates in its half hour
+ORDER = [("2x128", 128), ("4x128", 128), ("4x256", 128), ("2x128", 512)]
 
 
 def steps_of(size, batch):
