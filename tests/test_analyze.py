@@ -502,7 +502,7 @@ def test_help_shows_every_flag_with_its_default():
     r = subprocess.run([sys.executable, str(ROOT / "analyze.py"), "--help"], capture_output=True,
                        text=True, timeout=120, cwd=ROOT)
     flags = {w.strip("[],") for w in r.stdout.split() if w.startswith("[--")}
-    assert r.returncode == 0 and len(flags) == 10, r.stdout
+    assert r.returncode == 0 and len(flags) == 11, r.stdout
     assert " ".join(r.stdout.split()).count("(default: ") == len(flags)
 
 
