@@ -21,7 +21,6 @@ import torch
 # --------------------------------------------------------------------------------------------------
 # Errors and the command line
 
-
 class UserError(Exception):
     """Bad input. The scripts print it as one line, without a traceback, and exit with code 2."""
 
@@ -51,8 +50,8 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 
 
 def check_writable(out: Path, folders) -> None:
-    """Fail before any collection work where the datasets could not be written: a file in the way
-    of a folder, or no write permission (a read-only folder or file system)."""
+    """Fail before any work where the outputs could not be written: a file in the way of a folder,
+    or no write permission (a read-only folder or file system)."""
     for folder in folders:
         existing = next(p for p in (folder, *folder.parents) if p.exists())
         name = f"--out {out}" if existing == out else f"--out {out}: {existing}"
@@ -82,8 +81,7 @@ def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> No
     it in). types: field -> type where the default (None) does not tell it;
     choices: field -> allowed values."""
     types, choices = types or {}, choices or {}
-    groups = {g.title: g for g in parser._action_groups}
-    ablations = groups.get(ABLATIONS[0]) or parser.add_argument_group(*ABLATIONS)
+    groups = {g.title: g for g in parser._action_groups}   # one group, over several calls
     for f in dataclasses.fields(cls):
         name = "--" + f.name.replace("_", "-")
         kind = types.get(f.name) or (type(f.default) if f.default is not None else str)
@@ -92,7 +90,9 @@ def add_config_flags(parser, cls, presets: dict, types=None, choices=None) -> No
         shown = [] if f.default is None else [f"default {f.default}"]
         shown += [by_preset] if by_preset else []
         help = (f.metadata["help"] + (f" ({'; '.join(shown)})" if shown else "")).replace("%", "%%")
-        where = ablations if f.metadata.get("ablation") else parser
+        if f.metadata.get("ablation") and ABLATIONS[0] not in groups:
+            groups[ABLATIONS[0]] = parser.add_argument_group(*ABLATIONS)
+        where = groups[ABLATIONS[0]] if f.metadata.get("ablation") else parser
         if kind is bool:
             where.add_argument(name, action=argparse.BooleanOptionalAction, default=None,
                                help=help)
@@ -130,7 +130,6 @@ def add_preset_flag(parser, presets: dict, what: str) -> None:
 
 # --------------------------------------------------------------------------------------------------
 # Files: atomic writes, JSON, checkpoints
-
 
 def sha256(path: Path) -> str:
     h = hashlib.sha256()
@@ -205,7 +204,6 @@ def pid_alive(pid: int) -> bool:
 
 # --------------------------------------------------------------------------------------------------
 # Hardware and progress
-
 
 def bf16_available(device: torch.device) -> bool:
     """Whether bf16 is native here: a GPU that supports it, or a CPU with AMX or AVX512-BF16.

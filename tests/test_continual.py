@@ -217,6 +217,12 @@ def test_cli_defaults_and_bad_input(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--method", "l2n"],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "valid methods: l2m, l2m-oracle" in r.stderr
+    # the probes beside the method stand apart in --help, after every method flag
+    r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--help"],
+                       capture_output=True, text=True, cwd=ROOT)
+    method, ablations = r.stdout.split("\noptions:\n")[1].split("\nablations:\n")
+    assert "--no-fisher-penalty" in ablations and "--reset-optimizer" in ablations
+    assert "--fisher-penalty" not in method and "--pool-size" in method
 
 
 def test_identity_keys_and_pretrain_retention(base, tmp_path):
