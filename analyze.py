@@ -470,7 +470,7 @@ def find_runs(root: Path, notes: list) -> dict:
                     notes.append(f"incomplete: {run}: {cfg['method']} on {tasks}, no results.json "
                                  "yet (run its command again to finish it)")
                 else:
-                    n = sum((run / f"{i + 1:02d}-{t}" / "done.json").exists()
+                    n = sum((continual.task_folder(run, i, t) / "done.json").exists()
                             for i, t in enumerate(cfg["tasks"]))
                     notes.append(f"incomplete: {run}: {cfg['method']}, {n} of {len(cfg['tasks'])} "
                                  "tasks done, no results.json yet (continual.py resumes it)")
@@ -573,15 +573,19 @@ def by_task(records: list, field: str) -> dict:
     return dict(out)
 
 
-def seeds_text(by_task: dict) -> str:
-    n = sorted({len(v) for v in by_task.values()})
+def span_text(values) -> str:
+    """'10', or '10-40' where the values differ."""
+    n = sorted(set(values))
     return str(n[0]) if len(n) == 1 else f"{n[0]}-{n[-1]}"
+
+
+def seeds_text(by_task: dict) -> str:
+    return span_text(len(v) for v in by_task.values())
 
 
 def episodes_text(runs: list) -> str:
-    """The evaluation episodes behind each task's score of one seed: '10', or '10-40' if mixed."""
-    n = sorted({r.episodes for r in runs})
-    return str(n[0]) if len(n) == 1 else f"{n[0]}-{n[-1]}"
+    """The evaluation episodes behind each task's score of one seed."""
+    return span_text(r.episodes for r in runs)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1143,8 +1147,8 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
     cfg = plumbing.read_json(run / "config.json")
     tasks, settings = cfg["tasks"], continual.ContinualConfig(**cfg["settings"])
     net = pretrain.load_pretrained(cfg["pretrained"]["path"])
-    identity = settings.identity_keys if cfg["method"] == "l2m" else 0
-    pool = continual.prepare(cfg["method"], net, settings, tasks, identity)
+    pool = continual.prepare(cfg["method"], net, settings, tasks,
+                             continual.identity_keys(cfg["method"], settings))
     datasets, rng = task_datasets(data, tasks), np.random.default_rng(seed)
     if getattr(pool, "keys", None) is None or len(datasets) < len(tasks):
         raise plumbing.UserError(f"{run}: needs an L2M run (keys) and its datasets under {data}")
@@ -1171,8 +1175,8 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
         sims = keys @ mean
         others = [k for k in range(len(keys)) if k not in trained]
         best = max(others, key=lambda k: float(sims[k]))
-        own = lambda q: float(torch.isin((q @ keys.T).argmax(1), torch.tensor(trained)).float()
-                              .mean())
+        # the keys acting selects (KeyPool.select out of training: similarity alone)
+        own = lambda q: float(torch.isin(pool.select(q), torch.tensor(trained)).float().mean())
         rows.append({"task": task, "top key": trained[0], "cos to it": float(sims[trained[0]]),
                      "best other key": best, "cos to that": float(sims[best]),
                      "data on own keys": own(q_data), "acting on own keys": own(q_act),
@@ -1215,11 +1219,10 @@ def main(argv=None):
         return
     if args.drift:
         for run in map(Path, args.drift):
-            print(f"{run}\n| task | key (share) | norm of A B | drift, next task | drift, end |")
-            print("|---|---|---|---|---|")
-            for r in modulator_drift(run):
-                print(f"| {r['task']} | {r['key']} ({r['share']:.2f}) | {r['norm']:.2f} "
-                      f"| {r['drift next']:.3f} | {r['drift end']:.3f} |")
+            rows = [{"task": r["task"], "key (share)": f"{r['key']} ({r['share']:.2f})",
+                     "norm of A B": r["norm"], "drift, next task": r["drift next"],
+                     "drift, end": r["drift end"]} for r in modulator_drift(run)]
+            print(f"{run}\n" + "\n".join(markdown(rows)))
         return
     root = Path(args.runs)
     out = Path(args.out)

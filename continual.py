@@ -151,9 +151,14 @@ class EWC(nn.Module):
         self.active.fill_(1.0)
 
 
+def task_folder(out: Path, i: int, task: str) -> Path:
+    """Task i's run folder in a continual run: 01-<task>, 02-<task>, ..."""
+    return Path(out) / f"{i + 1:02d}-{task}"
+
+
 def sequence_evaluations(run, tasks: list[str]) -> list[dict]:
     """A continual run's evaluation after each task i (last_evaluation of run/NN-<task>/)."""
-    return [pretrain.last_evaluation(Path(run) / f"{i + 1:02d}-{t}") for i, t in enumerate(tasks)]
+    return [pretrain.last_evaluation(task_folder(run, i, t)) for i, t in enumerate(tasks)]
 
 
 def performance_matrix(evals: list[dict], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -211,6 +216,11 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
     return net.peft
 
 
+def identity_keys(method: str, cfg: ContinualConfig) -> int:
+    """L2M's identity keys (section 3.3's task-agnostic retention): --identity-keys for l2m only."""
+    return cfg.identity_keys if method == "l2m" else 0
+
+
 def identity_keys_only(pool):
     """The pool as a method that selects among its identity keys only: training them on the
     pre-training data teaches them where its states lie (section 3.3)."""
@@ -236,10 +246,6 @@ def load_state(net, optimizer, sub: Path) -> None:
     net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
     if optimizer is not None:
         optimizer.load_state_dict(torch.load(sub / "optimizer.pt", weights_only=True))
-
-
-def task_folder(out: Path, i: int, task: str) -> Path:
-    return out / f"{i + 1:02d}-{task}"
 
 
 def resume_point(net, optimizer, out: Path, tasks: list[str]) -> int:
@@ -271,7 +277,7 @@ def setup(method, tasks, cfg, pretrained, data, out, eval_pretrain, changed,
     net = pretrain.load_pretrained(pretrained, dropout=cfg.dropout, history_drop=cfg.history_drop)
     for t in tasks:
         finetune.check_task_fits(net, t)
-    identity = cfg.identity_keys if method == "l2m" else 0
+    identity = identity_keys(method, cfg)
     pre_tasks = (plumbing.read_checkpoint(pretrained)["config"]["tasks"]
                  if eval_pretrain or identity else [])
     pre_data = pretrain.load_datasets(pre_tasks, data, preset=preset) if pre_tasks else {}
@@ -390,7 +396,7 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     if finished is not None:
         return finished
     before = pretrain_before(s, cfg, out, pretrained)["aggregate"] if eval_pretrain else None
-    if method == "l2m" and cfg.identity_keys:   # task-agnostic retention (section 3.3)
+    if identity_keys(method, cfg):   # trained first, on the pre-training data
         train_identity_keys(s, cfg, out / "00-identity-keys")
     # One AdamW for the whole sequence, as the authors' (reset_optim_on_switch=False): its moments
     # carry over each switch and keep moving the last task's parameters for a while.
@@ -460,7 +466,7 @@ def main(argv=None):
     changed = plumbing.changed_fields(cfg, PRESETS[args.preset])
     name = args.suite or "+".join(tasks)
     for m in methods:
-        folder = m + ("+identity" if m == "l2m" and cfg.identity_keys else "")
+        folder = m + ("+identity" if identity_keys(m, cfg) else "")
         res = run(m, tasks, cfg, pretrained, data, root / name / folder, args.eval_pretrain,
                   changed, args.preset)
         print(f"{m} on {name}: final {res['final']:.3f}, forgetting {res['mean_forgetting']:.3f}"

@@ -74,7 +74,7 @@ TOKEN_TYPES = list(Config().slots)  # state, rtg, action, reward: the (IA)3 embe
 # The paper's four sizes (appendix 'Pre-training', table of MDDT variants) and small ones for CPUs.
 SIZES = {
     "tiny": dict(n_layer=2, n_head=2, n_embd=64),
-    "small": dict(n_layer=2, n_head=4, n_embd=128),  # the smallest to learn MT40 + DMC10 at all
+    "small": dict(n_layer=2, n_head=4, n_embd=128),  # the earlier small base's (LxW for others)
     "40M": dict(n_layer=6, n_head=12, n_embd=768),
     "58M": dict(n_layer=8, n_head=12, n_embd=768),
     "102M": dict(n_layer=8, n_head=16, n_embd=1024),

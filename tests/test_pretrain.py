@@ -190,6 +190,23 @@ def test_tiny_preset_end_to_end(data, tmp_path):
     assert again["acting_dtype"] == "float32" and again["tasks"] == ev["tasks"]
 
 
+def start_and_signal(args, out: Path, sig, extra=()) -> tuple[str, int]:
+    """Start `pretrain.py args --out out` and send `sig` as soon as it has written a new
+    checkpoint; -> its stderr and return code."""
+    def ckpt_mtime():
+        return (out / "ckpt.pt").stat().st_mtime_ns if (out / "ckpt.pt").exists() else None
+    old = ckpt_mtime()
+    cmd = [sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out", str(out), *extra]
+    p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    while time.time() < deadline and p.poll() is None and ckpt_mtime() == old:
+        time.sleep(0.01)
+    assert p.poll() is None, "the run finished before it could be interrupted"
+    p.send_signal(sig)
+    return p.communicate(timeout=60)[1], p.returncode
+
+
 def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
     """SIGKILL after the first checkpoint, resume, SIGTERM (which checkpoints), resume to the end:
     the same losses as one uninterrupted run, step for step (dropout on: the RNGs are restored)."""
@@ -197,28 +214,10 @@ def test_resume_after_kill_matches_uninterrupted(data, tmp_path):
     ref = cli(*args, "--out", tmp_path / "ref")
     assert ref.returncode == 0, ref.stderr
     out = tmp_path / "killed"
-
-    def ckpt_mtime():
-        return (out / "ckpt.pt").stat().st_mtime_ns if (out / "ckpt.pt").exists() else None
-
-    def start_and_signal(sig, extra=()):
-        """Start the run and send `sig` as soon as it has written a new checkpoint."""
-        old = ckpt_mtime()
-        cmd = [sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out", str(out),
-               *extra]
-        p = subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.PIPE, text=True)
-        deadline = time.time() + 90
-        while time.time() < deadline and p.poll() is None and ckpt_mtime() == old:
-            time.sleep(0.01)
-        assert p.poll() is None, "the run finished before it could be interrupted"
-        p.send_signal(sig)
-        return p.communicate(timeout=60)[1], p.returncode
-
-    _, rc = start_and_signal(signal.SIGKILL)
+    _, rc = start_and_signal(args, out, signal.SIGKILL)
     assert rc == -signal.SIGKILL
     killed_at = torch.load(out / "ckpt.pt", weights_only=True)["step"]
-    err, rc = start_and_signal(signal.SIGTERM, ["--resume"])
+    err, rc = start_and_signal(args, out, signal.SIGTERM, ["--resume"])
     assert (rc != 0 and "Traceback" not in err
             and "stopped by SIGTERM" in err.strip().splitlines()[-1]), err
     step = torch.load(out / "ckpt.pt", weights_only=True)["step"]
@@ -237,14 +236,7 @@ def test_a_compact_checkpoint_continues_the_run(data, tmp_path):
     args = [*FAST, "--steps", "40", "--ckpt-every", "10", "--data", data]
     assert cli(*args, "--out", tmp_path / "ref").returncode == 0
     out = tmp_path / "moved"
-    p = subprocess.Popen([sys.executable, str(ROOT / "pretrain.py"), *map(str, args), "--out",
-                          str(out)], cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
-    deadline = time.time() + 90
-    while time.time() < deadline and p.poll() is None and not (out / "ckpt.pt").exists():
-        time.sleep(0.01)
-    p.send_signal(signal.SIGTERM)   # checkpoints the step it stops at
-    p.wait(timeout=60)
+    start_and_signal(args, out, signal.SIGTERM)   # checkpoints the step it stops at
     step = torch.load(out / "ckpt.pt", weights_only=True)["step"]
     assert 10 <= step < 40
     pretrain.compact_checkpoint(out / "ckpt.pt", out / "resume.pt")
