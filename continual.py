@@ -70,6 +70,11 @@ class ContinualConfig(finetune.AdaptConfig):
                                  "(section 3.3's task-agnostic retention: 100)", low=0)
     identity_steps: int | None = flag(None, "updates training the identity keys (default: --steps)",
                                       low=1)
+    reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
+                                        "the sequence, reset_optim_on_switch=False; small preset: "
+                                        "on, since at its 20x rate and 2K updates a task the "
+                                        "moments' tail after a switch moves the previous task's "
+                                        "modulators by a tenth of their norm)")
     # ablations: probes beside the paper's method, off at every preset
     query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
                                       "authors'; --no-query-timestep: the states alone)",
@@ -77,17 +82,15 @@ class ContinualConfig(finetune.AdaptConfig):
     fisher_penalty: bool = flag(True, "EWC's Fisher from the gradient of the loss with the "
                                       "previous task's penalty in it, as the authors' "
                                       "(--no-fisher-penalty: the action loss alone)", ablation=True)
-    reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
-                                        "the sequence, reset_optim_on_switch=False: its moments "
-                                        "carry over a task switch)", ablation=True)
 
 
 PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
                  fisher_batch_size=32, identity_steps=20),
-    # 0.25% of the paper's samples per task (1000 x 64 against 100K x 256): 20x its learning rates
-    "small": dict(steps=1000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
-                  identity_steps=1000, lr_scale=20.0),
+    # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256, single-task FT's): 20x
+    # its learning rates, and a fresh optimizer for each task
+    "small": dict(steps=2000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
+                  identity_steps=1000, lr_scale=20.0, reset_optimizer=True),
     "paper": dict(),
 }
 

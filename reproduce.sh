@@ -43,10 +43,8 @@ case "$preset" in
     python analyze.py --runs runs/tiny --out results/tiny --resamples 2000 --data data/tiny \
       --tsne-checkpoint runs/tiny/pretrain/ckpt.pt --tsne-sequences 32 ;;
   small)  # the studies start from the shipped base (results/small/model.pt), as the README reports
-    step "3/5 single-task fine-tuning"
-    bash results/small/study_finetune.sh
-    step "4/5 continual fine-tuning"
-    bash results/small/study_continual.sh
+    step "3-4/5 single-task and continual fine-tuning, and the ablations"
+    python results/small/study.py
     step "5/5 tables and figures"
     cp runs/small/pretrain/{config.json,metrics.jsonl} results/small/runs/pretrain/
     python analyze.py --runs results/small/runs --out results/small --data data/small \

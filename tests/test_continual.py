@@ -129,6 +129,10 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
         assert row["best other key"] not in map(int, trained["keys_trained"])
         assert row["acting on own keys"] == pytest.approx(res["own_keys"][i][i], abs=0.02)
         assert -1 <= row["cos to that"] <= 1 and 0 <= row["data on own keys"] <= 1
+        # its routed replay scores as the run's evaluation did; forcing its key is another run
+        assert row["score"] == pytest.approx(res["matrix"][i][i], abs=0.02)
+        assert 0 <= row["score, top key forced"] <= 1
+        assert 0 <= row["forced rollouts on own keys"] <= 1
     assert "of its steps on its keys" in err and "of its acting steps on its keys" in err
     # L2M on Meta-World: 5e-5 (appendix) x 20
     assert json.loads((tmp_path / "config.json").read_text())["lr"] == pytest.approx(1e-3)
@@ -221,8 +225,9 @@ def test_cli_defaults_and_bad_input(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "continual.py"), "--help"],
                        capture_output=True, text=True, cwd=ROOT)
     method, ablations = r.stdout.split("\noptions:\n")[1].split("\nablations:\n")
-    assert "--no-fisher-penalty" in ablations and "--reset-optimizer" in ablations
+    assert "--no-fisher-penalty" in ablations and "--no-query-timestep" in ablations
     assert "--fisher-penalty" not in method and "--pool-size" in method
+    assert "--reset-optimizer" in method   # the small preset's: a setting, not a probe
 
 
 def test_identity_keys_and_pretrain_retention(base, tmp_path):

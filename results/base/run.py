@@ -19,17 +19,16 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(HERE.parent)]
 import plumbing  # noqa: E402
 import pretrain  # noqa: E402
+import runqueue  # noqa: E402  (results/runqueue.py)
 
 
 def commit(message: str) -> None:
     pretrain.compact_checkpoint(HERE / "ckpt.pt", HERE / "resume.pt")
-    files = [str(HERE / f) for f in ("resume.pt", "config.json", "metrics.jsonl")]
-    subprocess.run(["flock", "/tmp/git.lock", "sh", "-c",
-                    'git add -f "$@" && git commit -q -m "$0" -- "$@"', message, *files],
-                   cwd=ROOT, check=False)
+    runqueue.commit(message, [HERE / f for f in ("resume.pt", "config.json", "metrics.jsonl")],
+                    force=True)
 
 
 def main():

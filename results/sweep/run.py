@@ -20,6 +20,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
+sys.path.insert(0, str(HERE.parent))
+import runqueue  # noqa: E402  (results/runqueue.py)
 BUDGET_S = 1800          # one arm's training: half a CPU-hour
 # single-thread updates/s (bf16 autocast on AVX512-BF16, no AMX), measured alone
 RATE = {("2x128", 128): 15.16, ("2x128", 512): 3.338, ("4x128", 128): 8.211,
@@ -60,9 +62,7 @@ def run_arm(arm, code: Path, data: Path):
         shown = " ".join(cmd[1:]).replace(f"{code}/", "").replace(f"{ROOT}/", "")
         msg = (f"results/sweep/{name}: python {shown} "
                f"(rc 0, {wall / 60:.0f} min wall beside another arm)")
-        subprocess.run(["flock", "/tmp/git.lock", "sh", "-c",
-                        'git add "$@" && git commit -q -m "$0" -- "$@"', msg, *files],
-                       cwd=ROOT, check=False)
+        runqueue.commit(msg, files)
 
 
 if __name__ == "__main__":
