@@ -1170,8 +1170,9 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
             acting.append(unit(pool.query(model, batch)))
             return pool(model, batch, task_index)
 
-        def forced(model, batch, task_index):   # its top training key's modulator, whatever the
-            forced_acting.append(unit(pool.query(model, batch)))   # query would select
+        def forced(model, batch, task_index):
+            """Its top training key's modulator at every step, whatever the query selects."""
+            forced_acting.append(unit(pool.query(model, batch)))
             j = torch.full((len(task_index),), trained[0])
             return dict(mod=pool.modulators.mod(j)), dict(idx=j[:, None])
         # VecEnv seeds environment j with seed + j: task i's come after i tasks' episodes

@@ -72,9 +72,9 @@ class ContinualConfig(finetune.AdaptConfig):
                                       low=1)
     reset_optimizer: bool = flag(False, "a new AdamW for every task (the authors keep one across "
                                         "the sequence, reset_optim_on_switch=False; small preset: "
-                                        "on, since at its 20x rate and 2K updates a task the "
-                                        "moments' tail after a switch moves the previous task's "
-                                        "modulators by a tenth of their norm)")
+                                        "on, since at its 20x rate over 2K updates a task the old "
+                                        "moments go on moving the last task's modulators after "
+                                        "the switch)")
     # ablations: probes beside the paper's method, off at every preset
     query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
                                       "authors'; --no-query-timestep: the states alone)",

@@ -14,8 +14,9 @@ Parts, in order:
              the paper's 100 identity keys; ft, ewc and that L2M also score the pre-training tasks
              before and after (retention)
   ablations  seed 0, one default changed each: L2M's query token, layer and history, its pool
-             size and modulator on CW10, its optimizer (the paper's one across the sequence) on
-             CW10 and DMC6; LoRA's rank on the 16 tasks
+             size and modulator on CW10; its optimizer (the paper's one across the sequence),
+             the first block's query and the query without the timestep on CW10 and DMC6 too;
+             LoRA's rank on the 16 tasks
 Runs go to results/small/runs/{finetune,continual}[-s<seed>]/ and results/small/runs/ablations/.
 `python analyze.py --runs results/small/runs --out results/small` remakes the tables and figures.
 """
@@ -54,8 +55,10 @@ L2M_ABLATIONS = {
     "pool-size-10": ["--pool-size", "10"], "pool-size-60": ["--pool-size", "60"],
     # the paper's optimizer (one across the sequence; the small preset resets it at each task)
     "one-optimizer": ["--no-reset-optimizer"],
+    # a probe: the query without the timestep embedding, which episode starts of all tasks share
+    "no-query-timestep": ["--no-query-timestep"],
 }
-ON_DMC6_TOO = ("one-optimizer", "query-layer-first")
+ON_DMC6_TOO = ("one-optimizer", "query-layer-first", "no-query-timestep")
 LORA_RANKS = (1, 2, 4, 16, 32)   # appendix 'What rank is required in LoRA?' (8 is the default's)
 
 
@@ -92,7 +95,7 @@ def continual_job(method: str, suite: str, seed: int, base: str, root: Path = No
         ["continual.py", "--method", method, "--suite", suite, "--seed", seed, "--out", root,
          "--pretrained", base, *flags],
         done=[folder / "results.json"], outputs=[folder, before],
-        before=lambda: share_before(root, before) if "--eval-pretrain" in flags else None)
+        before=(lambda: share_before(root, before)) if "--eval-pretrain" in flags else None)
 
 
 def share_before(root: Path, before: Path) -> None:
