@@ -322,9 +322,14 @@ def pretrain_before(s: Setup, cfg: ContinualConfig, out: Path, pretrained: str) 
     key = dict(pretrained_sha256=plumbing.sha256(pretrained), episodes=cfg.eval_episodes,
                seed=cfg.seed, acting_dtype="float32")
     path = out.parent / "pretrain_before.json"
-    if not path.exists() or plumbing.read_json(path).get("key") != key:
-        ev = evaluate_pretraining(s, cfg, None, "pre-training tasks, before")
-        plumbing.write_json(path, dict(ev, key=key))
+    # another suite's folder beside this one may hold the same score (the same key)
+    for other in [path, *sorted(out.parent.parent.glob("*/pretrain_before.json"))]:
+        if other.exists() and plumbing.read_json(other).get("key") == key:
+            if other != path:
+                plumbing.write_json(path, plumbing.read_json(other))
+            return plumbing.read_json(path)
+    ev = evaluate_pretraining(s, cfg, None, "pre-training tasks, before")
+    plumbing.write_json(path, dict(ev, key=key))
     return plumbing.read_json(path)
 
 

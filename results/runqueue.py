@@ -16,7 +16,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +34,6 @@ class Job:
     args: list                      # a stage's script and its flags, run with this Python
     done: list                      # files whose presence means the run is finished
     outputs: list                   # folders / files to commit when it finishes
-    before: Callable | None = None  # called just before the run starts (e.g. to share a file)
 
     def finished(self) -> bool:
         return all(Path(f).exists() for f in self.done)
@@ -54,8 +52,6 @@ def run(jobs: list, code: Path = ROOT, parallel: int = 2, logs: Path = Path("/tm
 
     def one(job: Job):
         t0 = time.time()
-        if job.before:
-            job.before()
         log = logs / (job.name.replace(" ", "_").replace("/", "-") + ".log")
         with open(log, "w") as f:
             rc = subprocess.call([sys.executable, *map(str, job.args)], cwd=code, stdout=f,

@@ -21,7 +21,6 @@ Runs go to results/small/runs/{finetune,continual}[-s<seed>]/ and results/small/
 `python analyze.py --runs results/small/runs --out results/small` remakes the tables and figures.
 """
 import argparse
-import shutil
 import sys
 from itertools import zip_longest
 from pathlib import Path
@@ -94,17 +93,7 @@ def continual_job(method: str, suite: str, seed: int, base: str, root: Path = No
         f"{label or 'continual'} {folder.name} {suite} s{seed}",
         ["continual.py", "--method", method, "--suite", suite, "--seed", seed, "--out", root,
          "--pretrained", base, *flags],
-        done=[folder / "results.json"], outputs=[folder, before],
-        before=(lambda: share_before(root, before)) if "--eval-pretrain" in flags else None)
-
-
-def share_before(root: Path, before: Path) -> None:
-    """The base's score on its pre-training tasks is one for every suite: continual.py checks the
-    copy's key (checkpoint, episodes, seed) and scores it anew if it differs."""
-    for other in root.glob("*/pretrain_before.json"):
-        if not before.exists():
-            before.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy(other, before)
+        done=[folder / "results.json"], outputs=[folder, before])
 
 
 def jobs(parts: list, base: str) -> list:
