@@ -75,11 +75,6 @@ class ContinualConfig(finetune.AdaptConfig):
                                         "on, since at its 20x rate over 2K updates a task the old "
                                         "moments go on moving the last task's modulators after "
                                         "the switch)")
-    key_init: str = flag("uniform", "L2M's keys: 'uniform' on [-1, 1] (the paper's); 'query': "
-                                    "each new task's first unused key starts at the mean of its "
-                                    "queries (not in the paper: at a few thousand updates a task, "
-                                    "uniform keys split a task among several keys whose "
-                                    "modulators each see few updates)")
     # ablations: probes beside the paper's method, off at every preset
     query_timestep: bool = flag(True, "the query's state tokens keep the timestep embedding (the "
                                       "authors'; --no-query-timestep: the states alone)",
@@ -349,15 +344,6 @@ def train_identity_keys(s: Setup, cfg: ContinualConfig, sub: Path) -> None:
     s.net.load_state_dict(torch.load(sub / "state.pt", weights_only=True))
 
 
-def init_key(s: Setup, task: str, seed: int, windows: int = 1024) -> None:
-    """--key-init query: the task's first unused key at the mean query of `windows` windows of its
-    data (`seed` picks them, so a rerun is the same)."""
-    rng = np.random.default_rng(seed)
-    batch = pretrain.to_tensors(s.datasets[task].sample(windows, s.net.cfg.context, rng), s.device)
-    s.net.to(s.device).eval()
-    s.learner.init_key(s.net, batch)
-
-
 def end_task(learner, net, dataset, cfg: ContinualConfig, device, seed: int) -> dict:
     """What a method does when a task ends: the pools count their selections into eq. 3's penalty,
     EWC computes this task's Fisher and moves its anchor. -> {"keys_trained": key -> its share of
@@ -430,8 +416,6 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     for i, task in enumerate(tasks):
         sub = task_folder(out, i, task)
         if i >= done:
-            if cfg.key_init == "query" and method == "l2m" and not (sub / "ckpt.pt").exists():
-                init_key(s, task, cfg.seed * 1000 + i)
             # 1) train on task i; its final evaluation scores every task: row i of the matrix
             pretrain.train(s.net, s.learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
                            eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
@@ -473,7 +457,6 @@ def main(argv=None):
                               types={"lr": float, "pool_size": int, "identity_steps": int,
                                      "dropout": float, "history_drop": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
-                                       "key_init": ("uniform", "query"),
                                        "lr_schedule": finetune.LR_SCHEDULES})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]

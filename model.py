@@ -732,20 +732,6 @@ class KeyPool(nn.Module):
                    "all": torch.ones_like(self.identity)}[among]
         return sim.masked_fill(~allowed, -math.inf).topk(self.top_k, dim=-1).indices
 
-    @torch.no_grad()
-    def init_key(self, model, batch) -> int | None:
-        """A new task's first unused key moves to the mean of the task's queries (batch: its data;
-        not in the paper, whose keys stay at their U(-1, 1) start): the task's queries then all
-        select it, one modulator trains on all of them. Keeps the key's norm, so the key loss
-        moves it as fast as any other. -> the key's index, None when every key is used."""
-        unused = torch.nonzero((self.counts == 0) & ~self.identity).flatten()
-        if len(unused) == 0:
-            return None
-        j = int(unused[0])
-        mean = self.query(model, batch).float().mean(0)
-        self.keys[j] = F.normalize(mean, dim=0) * self.keys[j].norm()
-        return j
-
     def route(self, model, batch, among=None):
         q = self.query(model, batch)
         idx = self.select(q, among)

@@ -7,7 +7,6 @@ import sys
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from model import (IA3, MDDT, METHODS, Adapters, LoRA, ModulationPool, PromptPool,  # noqa: E402
@@ -166,26 +165,6 @@ def test_count_penalty_changes_the_chosen_key():
     pool.freeze_counts()
     assert pool.select(q).item() == 1  # (1 + 0.9) / 2 / 11 < (1 + 0.5) / 2 / 1
     assert pool.eval().select(q).item() == 0  # acting ignores the counts
-
-
-def test_key_init_moves_the_first_unused_key_to_the_mean_query():
-    """--key-init query: a new task's first unused key points at its queries' mean, keeps its
-    norm, and wins most of their selections; keys an earlier task selected stay where they are."""
-    model = tiny()
-    pool = ModulationPool(model.cfg, size=4).train()
-    b = batch(model.cfg, B=8)
-    pool.update_counts(torch.tensor([[0]] * 5))   # an earlier task used key 0
-    pool.freeze_counts()
-    before = pool.keys.detach().clone()
-    assert pool.init_key(model, b) == 1
-    q = pool.query(model, b)
-    torch.testing.assert_close(F.normalize(pool.keys[1], dim=0), F.normalize(q.mean(0), dim=0))
-    torch.testing.assert_close(pool.keys[1].norm(), before[1].norm())
-    assert torch.equal(pool.keys[[0, 2, 3]], before[[0, 2, 3]])
-    assert pool.select(q.mean(0, keepdim=True)).item() == 1
-    assert (pool.select(q)[:, 0] == 1).float().mean() > 0.5
-    pool.update_counts(torch.arange(4)[:, None])   # every key used: none left to move
-    assert pool.init_key(model, b) is None
 
 
 def test_oracle_routes_by_task_index():
