@@ -324,10 +324,10 @@ def pretrain_before(s: Setup, cfg: ContinualConfig, out: Path, pretrained: str) 
     path = out.parent / "pretrain_before.json"
     # another suite's folder beside this one may hold the same score (the same key)
     for other in [path, *sorted(out.parent.parent.glob("*/pretrain_before.json"))]:
-        if other.exists() and plumbing.read_json(other).get("key") == key:
+        if other.exists() and (ev := plumbing.read_json(other)).get("key") == key:
             if other != path:
-                plumbing.write_json(path, plumbing.read_json(other))
-            return plumbing.read_json(path)
+                plumbing.write_json(path, ev)
+            return ev
     ev = evaluate_pretraining(s, cfg, None, "pre-training tasks, before")
     plumbing.write_json(path, dict(ev, key=key))
     return plumbing.read_json(path)
