@@ -40,18 +40,23 @@ class Job:
 
 
 def run(jobs: list, code: Path = ROOT, parallel: int = 2, logs: Path = Path("/tmp/queue"),
-        repo: Path = ROOT) -> int:
+        repo: Path = ROOT, start_within_h: float = None) -> int:
     """Run the unfinished jobs (in `code`), `parallel` at a time, in order, committing each
-    finished one's outputs to `repo`; -> how many failed."""
+    finished one's outputs to `repo`; start none after `start_within_h` hours (a session's end:
+    the runs in flight finish, the rest wait for the next call); -> how many failed."""
     todo = [j for j in jobs if not j.finished()]
     print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, "
           f"{parallel} at a time (logs: {logs}/)", flush=True)
     logs.mkdir(parents=True, exist_ok=True)
-    lock, state = threading.Lock(), {"ended": 0, "failed": 0, "busy_s": 0.0}
+    lock, state = threading.Lock(), {"ended": 0, "failed": 0, "waiting": 0, "busy_s": 0.0}
     start = time.time()
 
     def one(job: Job):
         t0 = time.time()
+        if start_within_h is not None and t0 - start > start_within_h * 3600:
+            with lock:
+                state["waiting"] += 1
+            return
         log = logs / (job.name.replace(" ", "_").replace("/", "-") + ".log")
         with open(log, "w") as f:
             rc = subprocess.call([sys.executable, *map(str, job.args)], cwd=code, stdout=f,
@@ -76,4 +81,6 @@ def run(jobs: list, code: Path = ROOT, parallel: int = 2, logs: Path = Path("/tm
 
     with ThreadPoolExecutor(parallel) as pool:
         list(pool.map(one, todo))
+    if state["waiting"]:
+        print(f"{state['waiting']} runs not started (--start-within-h): run it again", flush=True)
     return state["failed"]

@@ -41,6 +41,12 @@ def test_the_queue_skips_done_runs_and_commits_each_finished_one(tmp_path):
     assert sorted(m.split(":")[0] for m in subjects) == ["a", "c"]   # a commit a finished run
     assert git(repo, "ls-files").split() == ["a.txt", "c.txt"]       # holding just its outputs
     assert (tmp_path / "logs" / "fails.log").exists()
+    # past its start window a queue starts nothing; a later call runs what is left
+    late = runqueue.Job("d", ["-c", write, repo / "d.txt"], [repo / "d.txt"], [repo / "d.txt"])
+    assert runqueue.run([late], code=repo, logs=tmp_path / "logs", repo=repo,
+                        start_within_h=-1) == 0 and not late.finished()
+    assert runqueue.run([late], code=repo, logs=tmp_path / "logs", repo=repo) == 0
+    assert late.finished()
 
 
 def test_the_study_holds_the_issue_set_and_refuses_another_base(tmp_path, monkeypatch):

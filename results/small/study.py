@@ -158,6 +158,8 @@ def main():
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one thread each)")
     p.add_argument("--code", default=str(ROOT),
                    help="the checkout whose scripts run (a copy, to edit main meanwhile)")
+    p.add_argument("--start-within-h", type=float, default=None, help="start no run after this "
+                   "many hours (before a session ends; a later call goes on from there)")
     p.add_argument("--list", action="store_true", help="print the runs and exit")
     args = p.parse_args()
     base = Path(args.pretrained).resolve()   # the runs start in --code: absolute paths
@@ -169,7 +171,8 @@ def main():
         for j in queue:
             print(f"{'done' if j.finished() else 'todo'}  {j.name}")
         return
-    sys.exit(1 if runqueue.run(queue, Path(args.code), args.parallel) else 0)
+    sys.exit(1 if runqueue.run(queue, Path(args.code), args.parallel,
+                                start_within_h=args.start_within_h) else 0)
 
 
 if __name__ == "__main__":
