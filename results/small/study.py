@@ -171,8 +171,8 @@ def main():
         for j in queue:
             print(f"{'done' if j.finished() else 'todo'}  {j.name}")
         return
-    sys.exit(1 if runqueue.run(queue, Path(args.code), args.parallel,
-                                start_within_h=args.start_within_h) else 0)
+    failed = runqueue.run(queue, Path(args.code), args.parallel, start_within_h=args.start_within_h)
+    sys.exit(1 if failed else 0)
 
 
 if __name__ == "__main__":
