@@ -6,6 +6,7 @@ finishes; a rerun skips what is committed, a killed run resumes).
     python results/small/study.py                      # every part, in the order below
     python results/small/study.py --part headline      # only the 3-seed headline set
     python results/small/study.py --list               # the runs and whether each is done
+    python results/small/study.py --start-within-h 1.7 # a session: no run starts after 1.7 h
 
 Parts, in order:
   headline   3 seeds: continual l2m, l2m-oracle, l2p-pv2, ewc, ft on CW10 and DMC6; single-task
