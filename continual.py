@@ -328,9 +328,9 @@ def pretrain_before(s: Setup, cfg: ContinualConfig, out: Path, pretrained: str) 
             if other != path:
                 plumbing.write_json(path, ev)
             return ev
-    ev = evaluate_pretraining(s, cfg, None, "pre-training tasks, before")
-    plumbing.write_json(path, dict(ev, key=key))
-    return plumbing.read_json(path)
+    ev = dict(evaluate_pretraining(s, cfg, None, "pre-training tasks, before"), key=key)
+    plumbing.write_json(path, ev)
+    return ev
 
 
 def train_identity_keys(s: Setup, cfg: ContinualConfig, sub: Path) -> None:

@@ -48,15 +48,13 @@ def run(jobs: list, code: Path = ROOT, parallel: int = 2, logs: Path = Path("/tm
     print(f"{len(jobs) - len(todo)} of {len(jobs)} runs done; {len(todo)} to run, "
           f"{parallel} at a time (logs: {logs}/)", flush=True)
     logs.mkdir(parents=True, exist_ok=True)
-    lock, state = threading.Lock(), {"ended": 0, "failed": 0, "waiting": 0, "busy_s": 0.0}
+    lock, state = threading.Lock(), {"ended": 0, "failed": 0, "busy_s": 0.0}
     start = time.time()
 
     def one(job: Job):
         t0 = time.time()
         if start_within_h is not None and t0 - start > start_within_h * 3600:
-            with lock:
-                state["waiting"] += 1
-            return
+            return   # not counted as ended: what is left for the next call
         log = logs / (job.name.replace(" ", "_").replace("/", "-") + ".log")
         with open(log, "w") as f:
             rc = subprocess.call([sys.executable, *map(str, job.args)], cwd=code, stdout=f,
@@ -81,6 +79,7 @@ def run(jobs: list, code: Path = ROOT, parallel: int = 2, logs: Path = Path("/tm
 
     with ThreadPoolExecutor(parallel) as pool:
         list(pool.map(one, todo))
-    if state["waiting"]:
-        print(f"{state['waiting']} runs not started (--start-within-h): run it again", flush=True)
+    if len(todo) > state["ended"]:
+        print(f"{len(todo) - state['ended']} runs not started (--start-within-h): run it again",
+              flush=True)
     return state["failed"]
