@@ -1141,10 +1141,11 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
     all). At the end of each task i (its state.pt): the cosine between task i's mean query on its
     data and its top training key, and the best other key; the share of data windows and of
     acting steps whose most similar key is one it trained (acting: task i's episodes of the run's
-    own evaluation after task i, the same seeds); how far the acting queries lie from the data's;
-    and the task's score as routed and with its top training key forced at every step, beside the
-    share of the forced rollouts' queries that would route to its keys: whether a policy leaves
-    its data's states because it routes elsewhere, or routes elsewhere because it left them.
+    own evaluation after task i, the same seeds), also at an episode's start alone; how far the
+    acting queries lie from the data's; and the task's score as routed and with its top training
+    key forced at every step, beside the share of the forced rollouts' queries that would route to
+    its keys: whether a policy leaves its data's states because it routes elsewhere, or routes
+    elsewhere because it left them.
     Reads the run's state.pt files, which are not committed: a run of your own, with its
     datasets under `data`."""
     cfg = plumbing.read_json(run / "config.json")
@@ -1164,10 +1165,11 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
         trained = [int(k) for k in plumbing.read_json(sub / "done.json")["keys_trained"]]
         keys = unit(pool.keys)
         q_data = unit(pool.query(net, windows(datasets[task], n_windows, net.cfg.context, rng)))
-        acting, forced_acting = [], []   # the queries of task i's rollouts
+        acting, forced_acting, steps = [], [], []   # the queries of task i's rollouts, their t
 
         def record(model, batch, task_index):
             acting.append(unit(pool.query(model, batch)))
+            steps.append(batch["timesteps"][:, -1])
             return pool(model, batch, task_index)
 
         def forced(model, batch, task_index):
@@ -1181,7 +1183,10 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
             net, [task], datasets, settings.eval_episodes, first, method=m,
             label=f"routing {task} ({name})")["tasks"][task]) for name, m in
             (("routed", record), ("forced", forced))}
-        q_act = torch.cat(acting)
+        q_act, t_act = torch.cat(acting), torch.cat(steps)
+        # an episode's first step: the query sees one state, and the wrong modulator from there on
+        # can lead the rollout away from the data
+        q_start = unit(pool.query(net, windows(datasets[task], n_windows, 1, rng, first=1)))
         mean = unit(q_data.mean(0))
         sims = keys @ mean
         others = [k for k in range(len(keys)) if k not in trained]
@@ -1191,6 +1196,7 @@ def routing(run: Path, data: Path, n_windows: int = 512, seed: int = 0) -> list[
         rows.append({"task": task, "top key": trained[0], "cos to it": float(sims[trained[0]]),
                      "best other key": best, "cos to that": float(sims[best]),
                      "data on own keys": own(q_data), "acting on own keys": own(q_act),
+                     "data, first step": own(q_start), "acting, steps < 5": own(q_act[t_act < 5]),
                      "cos acting mean, data mean": float(unit(q_act.mean(0)) @ mean),
                      "score": score["routed"], "score, top key forced": score["forced"],
                      "forced rollouts on own keys": own(torch.cat(forced_acting))})

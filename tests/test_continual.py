@@ -129,6 +129,8 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
         assert row["best other key"] not in map(int, trained["keys_trained"])
         assert row["acting on own keys"] == pytest.approx(res["own_keys"][i][i], abs=0.02)
         assert -1 <= row["cos to that"] <= 1 and 0 <= row["data on own keys"] <= 1
+        # the same at an episode's start (NaN if no step or window of it were kept)
+        assert 0 <= row["data, first step"] <= 1 and 0 <= row["acting, steps < 5"] <= 1
         # its routed replay scores as the run's evaluation did; forcing its key is another run
         assert row["score"] == pytest.approx(res["matrix"][i][i], abs=0.02)
         assert 0 <= row["score, top key forced"] <= 1
