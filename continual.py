@@ -56,6 +56,9 @@ class ContinualConfig(finetune.AdaptConfig):
     query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the "
                                          "output of the first, middle or last block")
     query_history: int = flag(5, "timesteps of the context the query averages over", low=1)
+    key_loss: str = flag("pull", "the pool's key term (eq. 4): pull, the paper's (the selected key "
+                                 "toward the query), or contrast (not the paper's: a cross-entropy "
+                                 "over all keys, so that acting picks the key training did)")
     modulator: str = flag("lora", "L2M's modulators: lora, or ia3 "
                                   "(appendix 'Alternative Modulators')")
     ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 "
@@ -205,7 +208,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
     layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2),
              "last": net.cfg.n_layer}
     query = dict(token=cfg.query_token, layer=layer[cfg.query_layer], history=cfg.query_history,
-                 query_time=cfg.query_timestep)
+                 query_time=cfg.query_timestep, key_loss=cfg.key_loss)
     try:
         if method.startswith("l2p"):
             net.peft = M.METHODS[method](net.cfg, size=cfg.pool_size or 100, **query)
@@ -215,7 +218,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
                                         kind=cfg.modulator, rank=cfg.lora_rank, oracle=oracle,
                                         n_identity=identity, **query)
     except ValueError as e:
-        raise plumbing.UserError(f"--query-token / --query-layer / --modulator: {e}")
+        raise plumbing.UserError(f"--query-token / --query-layer / --modulator / --key-loss: {e}")
     return net.peft
 
 
@@ -457,6 +460,7 @@ def main(argv=None):
                               types={"lr": float, "pool_size": int, "identity_steps": int,
                                      "dropout": float, "history_drop": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
+                                       "key_loss": ("pull", "contrast"),
                                        "lr_schedule": finetune.LR_SCHEDULES})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]

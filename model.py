@@ -672,22 +672,29 @@ class PTuningV2(Prompt):  # Liu et al. 2021: key/value prefixes in every layer
 
 
 # ---- pools: L2P (Wang et al. 2022) and L2M (section 2.2, appendix 'Continual Fine-Tuning') ------
+CONTRAST_TEMPERATURE = 0.1   # key_loss='contrast': cosines / 0.1, logits in [-10, 10]
+
+
 class KeyPool(nn.Module):
     """Learned keys and the key-query selection that the L2P prompt pool and the L2M modulation
     pool share. Query (eq. 2): the mean over the last `history` timesteps of the `token` tokens
     ('state', or e.g. 'state+rtg') of the frozen model at `layer` (0: the embedding, with the
     timestep embedding when query_time; i: block i's output). Keys >= size are identity keys: no
-    modulation (section 3.3). The training loop adds aux['loss'] (eq. 4) and calls freeze_counts()
-    after each task (eq. 3's penalty)."""
+    modulation (section 3.3). The training loop adds aux['loss'] (eq. 4's key term; key_loss:
+    'pull', the paper's, or 'contrast', see route) and calls freeze_counts() after each task (eq.
+    3's penalty)."""
 
     def __init__(self, cfg, size, top_k=1, lam=0.5, token="state", layer=0, history=None,
-                 query_time=True, n_identity=0, keys=True):
+                 query_time=True, n_identity=0, keys=True, key_loss="pull"):
         super().__init__()
         bad = set(token.split("+")) - set(cfg.slots)
         if bad or not 0 <= layer <= cfg.n_layer:
             raise ValueError(f"query token must join {', '.join(cfg.slots)} with '+', "
                              f"layer be 0..{cfg.n_layer}")
+        if key_loss not in ("pull", "contrast") or (key_loss == "contrast" and top_k != 1):
+            raise ValueError("key loss must be 'pull', or 'contrast' with one key a sample")
         self.size, self.top_k, self.lam, self.layer = size, top_k, lam, layer
+        self.key_loss = key_loss
         self.history, self.query_time = history or cfg.context, query_time
         self.slots = [s for t in token.split("+") for s in cfg.slots[t]]
         K = size + n_identity
@@ -720,8 +727,7 @@ class KeyPool(nn.Module):
         the selection counts up to the previous task (eq. 3) so a new task takes fresh keys;
         acting: similarity alone. among: the keys that compete: 'tasks' (default while training),
         'identity' (training the identity keys on pre-training data), 'all' (default acting)."""
-        with torch.autocast(q.device.type, enabled=False):  # a discrete choice: no bf16 in it
-            sim = F.normalize(q.float(), dim=-1) @ F.normalize(self.keys.float(), dim=-1).T
+        sim = self.similarity(q)
         if self.training:
             # as the authors' code, shift the cosine to [0, 1] first: a negative similarity
             # would gain from a large count; n + 1 keeps never-selected keys finite and still
@@ -732,15 +738,26 @@ class KeyPool(nn.Module):
                    "all": torch.ones_like(self.identity)}[among]
         return sim.masked_fill(~allowed, -math.inf).topk(self.top_k, dim=-1).indices
 
+    def similarity(self, q):
+        """(B, K) cosine similarity of each query to every key, in fp32."""
+        with torch.autocast(q.device.type, enabled=False):  # a discrete choice: no bf16 in it
+            return F.normalize(q.float(), dim=-1) @ F.normalize(self.keys.float(), dim=-1).T
+
     def route(self, model, batch, among=None):
         q = self.query(model, batch)
         idx = self.select(q, among)
-        # pull the selected keys toward the query: L2P's surrogate loss, the key term of eq. 4
-        # (lambda 0.5); 1 - cos has the gradient of -cos and reads as a distance
-        cos = F.cosine_similarity(q[:, None], self.keys[idx], dim=-1)  # (B, top_k)
         if self.training:  # n(k_i) of eq. 3 counts the selections made while training
             self.update_counts(idx)
-        return idx, dict(loss=self.lam * (1 - cos).sum(1).mean(), idx=idx)
+        if self.key_loss == "pull":
+            # pull the selected keys toward the query: L2P's surrogate loss, the key term of eq. 4
+            # (lambda 0.5); 1 - cos has the gradient of -cos and reads as a distance
+            cos = F.cosine_similarity(q[:, None], self.keys[idx], dim=-1)  # (B, top_k)
+            return idx, dict(loss=self.lam * (1 - cos).sum(1).mean(), idx=idx)
+        # 'contrast' (not the paper's): a cross-entropy over all keys' similarities whose target
+        # is the key chosen with eq. 3's penalty; it also pushes the keys acting would pick instead
+        # (which lack the penalty) away from this query, so that acting picks what training did
+        logits = self.similarity(q) / CONTRAST_TEMPERATURE
+        return idx, dict(loss=self.lam * F.cross_entropy(logits, idx[:, 0]), idx=idx)
 
     @torch.no_grad()
     def update_counts(self, idx):
@@ -758,7 +775,7 @@ class ModulationPool(KeyPool):
     oracle: L2M-oracle, the modulator is the task index (pass task; size = number of tasks; no
     keys). n_identity: extra keys meaning 'no modulation' (task-agnostic retention): train them on
     pre-training data with among='identity' (only the key loss reaches them); acting, all keys
-    compete. query: KeyPool's token, layer, history, query_time.
+    compete. query: KeyPool's token, layer, history, query_time, key_loss.
     """
 
     def __init__(self, cfg, size=30, kind="lora", rank=8, alpha=None, targets=("q", "v", "fc"),

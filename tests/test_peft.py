@@ -167,6 +167,33 @@ def test_count_penalty_changes_the_chosen_key():
     assert pool.eval().select(q).item() == 0  # acting ignores the counts
 
 
+@pytest.mark.parametrize("key_loss", ["pull", "contrast"])
+def test_contrast_key_loss_makes_acting_pick_the_trained_key(key_loss):
+    """A new task's queries (e0 +- e3) spread about its key's place, and an earlier task's key
+    (key 0, counted) lies on one of them. Training selects key 1 for both (eq. 3's penalty); the
+    paper's pull brings key 1 to their mean, so acting, without the penalty, still gives e0 + e3
+    to key 0. The contrastive key term also pushes key 0 away from it: acting then agrees."""
+    cfg = tiny().cfg
+    pool = ModulationPool(cfg, size=3, key_loss=key_loss)
+    e = torch.eye(cfg.n_embd)
+    q = torch.stack([e[0] + e[3], e[0] - e[3]])
+    with torch.no_grad():
+        pool.keys[:] = torch.stack([e[0] + e[3], e[0] + e[2], -e[0]])
+    pool.frozen[0] = 10           # key 0: an earlier task's
+    pool.query = lambda model, batch: q
+    opt = torch.optim.Adam([pool.keys], lr=0.02)
+    for _ in range(300):
+        idx, aux = pool.train().route(None, None)
+        assert idx[:, 0].tolist() == [1, 1]
+        opt.zero_grad()
+        aux["loss"].backward()
+        opt.step()
+    acting = pool.eval().select(q)[:, 0].tolist()
+    assert acting == ([0, 1] if key_loss == "pull" else [1, 1])
+    with pytest.raises(ValueError, match="one key a sample"):   # L2P's top 5
+        PromptPool(cfg, key_loss=key_loss if key_loss == "contrast" else "push")
+
+
 def test_oracle_routes_by_task_index():
     model = tiny()
     pool = METHODS["l2m-oracle"](model.cfg, n_tasks=3).eval()
