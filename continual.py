@@ -56,9 +56,6 @@ class ContinualConfig(finetune.AdaptConfig):
     query_layer: str = flag("embedding", "where the query is read: the embedding layer, or the "
                                          "output of the first, middle or last block")
     query_history: int = flag(5, "timesteps of the context the query averages over", low=1)
-    key_loss: str = flag("pull", "the pool's key term (eq. 4): pull, the paper's (the selected key "
-                                 "toward the query), or contrast (not the paper's: a cross-entropy "
-                                 "over all keys, so that acting picks the key training did)")
     modulator: str = flag("lora", "L2M's modulators: lora, or ia3 "
                                   "(appendix 'Alternative Modulators')")
     ewc_lambda: float = flag(1e4, "the penalty's weight for ewc and l2 "
@@ -85,6 +82,9 @@ class ContinualConfig(finetune.AdaptConfig):
     fisher_penalty: bool = flag(True, "EWC's Fisher from the gradient of the loss with the "
                                       "previous task's penalty in it, as the authors' "
                                       "(--no-fisher-penalty: the action loss alone)", ablation=True)
+    key_loss: str = flag("pull", "the pool's key term (eq. 4): pull, the paper's (the selected key "
+                                 "toward the query), or contrast (a cross-entropy over all keys, so "
+                                 "that acting picks the key training did)", ablation=True)
 
 
 PRESETS = {
