@@ -727,7 +727,10 @@ class KeyPool(nn.Module):
         the selection counts up to the previous task (eq. 3) so a new task takes fresh keys;
         acting: similarity alone. among: the keys that compete: 'tasks' (default while training),
         'identity' (training the identity keys on pre-training data), 'all' (default acting)."""
-        sim = self.similarity(q)
+        return self.pick(self.similarity(q), among)
+
+    def pick(self, sim, among=None):
+        """select's choice from the (B, K) similarities."""
         if self.training:
             # as the authors' code, shift the cosine to [0, 1] first: a negative similarity
             # would gain from a large count; n + 1 keeps never-selected keys finite and still
@@ -745,7 +748,8 @@ class KeyPool(nn.Module):
 
     def route(self, model, batch, among=None):
         q = self.query(model, batch)
-        idx = self.select(q, among)
+        sim = self.similarity(q)
+        idx = self.pick(sim, among)
         if self.training:  # n(k_i) of eq. 3 counts the selections made while training
             self.update_counts(idx)
         if self.key_loss == "pull":
@@ -756,7 +760,7 @@ class KeyPool(nn.Module):
         # 'contrast' (not the paper's): a cross-entropy over all keys' similarities whose target
         # is the key chosen with eq. 3's penalty; it also pushes the keys acting would pick instead
         # (which lack the penalty) away from this query, so that acting picks what training did
-        logits = self.similarity(q) / CONTRAST_TEMPERATURE
+        logits = sim / CONTRAST_TEMPERATURE
         return idx, dict(loss=self.lam * F.cross_entropy(logits, idx[:, 0]), idx=idx)
 
     @torch.no_grad()
