@@ -13,7 +13,7 @@ held-out data windows of each task, this prints
      preset's learning rate, 2000 updates of 64 queries a task in the suite's order, then the share
      of each task's held-out queries whose most similar key (acting's rule) is one it trained: the
      best a run's acting could reach if rollouts stayed on the data's states.
-One thread, a few minutes; needs the suite's datasets (collect.py).
+One thread, 5 (DMC6) to 20 (CW10) minutes; needs the suite's datasets (collect.py).
 """
 import argparse
 import sys
