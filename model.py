@@ -747,7 +747,11 @@ class KeyPool(nn.Module):
             return F.normalize(q.float(), dim=-1) @ F.normalize(self.keys.float(), dim=-1).T
 
     def route(self, model, batch, among=None):
-        q = self.query(model, batch)
+        return self.route_query(self.query(model, batch), among)
+
+    def route_query(self, q, among=None):
+        """route's choice and key loss for (B, d) queries already computed (a replay of the keys'
+        training on cached queries, results/routing/coverage.py, calls it alone)."""
         sim = self.similarity(q)
         idx = self.pick(sim, among)
         if self.training:  # n(k_i) of eq. 3 counts the selections made while training

@@ -73,7 +73,7 @@ def separability(train: list, test: list, first: list, seed: int) -> dict:
 
 def replay_keys(cfg, train: list, test: list, size: int, lr: float, steps: int, batch: int,
                 seed: int) -> tuple[list, list]:
-    """The keys' training replayed (KeyPool.route's pull and eq. 3's penalty) ->
+    """The keys' training replayed (KeyPool.route_query: eq. 3's penalty, counts, key loss) ->
     (per task: the share of its test queries acting routes to its trained keys, its keys)."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -85,10 +85,7 @@ def replay_keys(cfg, train: list, test: list, size: int, lr: float, steps: int, 
         before = pool.counts.clone()
         for _ in range(steps):
             x = q[torch.randint(len(q), (batch,), generator=gen)]
-            idx = pool.pick(pool.similarity(x))
-            pool.update_counts(idx)
-            cos = F.cosine_similarity(x[:, None], pool.keys[idx], dim=-1)
-            loss = pool.lam * (1 - cos).sum(1).mean()
+            loss = pool.route_query(x)[1]["loss"]
             opt.zero_grad()
             loss.backward()
             opt.step()
