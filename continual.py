@@ -204,6 +204,9 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
             net.anchor = EWC(net, cfg.ewc_lambda, fisher=method == "ewc")
             return net.anchor
         return None
+    if cfg.state_stats == "task" and not method.startswith("l2m"):
+        raise plumbing.UserError("--state-stats task needs a key per task to hold the scale: "
+                                 "l2m or l2m-oracle")
     net.requires_grad_(False)
     layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2),
              "last": net.cfg.n_layer}
@@ -216,10 +219,19 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
             oracle = method == "l2m-oracle"
             net.peft = M.ModulationPool(net.cfg, size=len(tasks) if oracle else cfg.pool_size or 30,
                                         kind=cfg.modulator, rank=cfg.lora_rank, oracle=oracle,
-                                        n_identity=identity, **query)
+                                        n_identity=identity,
+                                        task_stats=cfg.state_stats == "task", **query)
     except ValueError as e:
         raise plumbing.UserError(f"--query-token / --query-layer / --modulator / --key-loss: {e}")
     return net.peft
+
+
+def set_task_stats(pool, i: int, dataset) -> None:
+    """--state-stats task: the keys task i may take (the oracle's key i; L2M's keys no earlier
+    task selected, eq. 3's penalty steers it there) standardise states by task i's data."""
+    keys = (torch.tensor([i]) if pool.oracle else
+            torch.nonzero((pool.frozen == 0) & ~pool.identity).flatten())
+    pool.set_key_stats(keys, *pretrain.state_stats([dataset]))
 
 
 def identity_keys(method: str, cfg: ContinualConfig) -> int:
@@ -419,6 +431,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     for i, task in enumerate(tasks):
         sub = task_folder(out, i, task)
         if i >= done:
+            if cfg.state_stats == "task":
+                set_task_stats(s.net.peft, i, s.datasets[task])
             # 1) train on task i; its final evaluation scores every task: row i of the matrix
             pretrain.train(s.net, s.learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
                            eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
@@ -461,7 +475,8 @@ def main(argv=None):
                                      "dropout": float, "history_drop": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
                                        "key_loss": ("pull", "contrast"),
-                                       "lr_schedule": finetune.LR_SCHEDULES})
+                                       "lr_schedule": finetune.LR_SCHEDULES,
+                                       "state_stats": finetune.STATE_STATS})
     args = p.parse_args(argv)
     methods = METHODS if args.method == "all" else [args.method]
     if any(m not in METHODS for m in methods):

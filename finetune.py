@@ -75,6 +75,11 @@ class AdaptConfig:
                             "evaluation acts in fp32")
     seed: int = flag(0, "seeds the method's initial parameters, the data sampling and evaluation",
                      low=0)
+    state_stats: str = flag("base", "'base': states standardised by the pre-training data's "
+                                    "statistics, as the base model learned them; 'task': by the "
+                                    "task's own data (continual: L2M's keys, each by its task's, "
+                                    "see model.ModulationPool), since a new task can sit far "
+                                    "outside the base's scale", ablation=True)
 
 
 @dataclass
@@ -89,10 +94,6 @@ class FinetuneConfig(AdaptConfig):
                                        "output, 4d -> 4d, as the authors), fc_weight (mlp.fc's "
                                        "weight, d -> 4d). Section 2.2: query, value and the MLP",
                              ablation=True)
-    state_stats: str = flag("base", "'base': states standardised by the pre-training data's "
-                                    "statistics, as the base model learned them; 'task': by the "
-                                    "fine-tuning data's (one task's positions span a small part "
-                                    "of the base's scale)", ablation=True)
 
 
 PRESETS = {
@@ -106,6 +107,7 @@ PRESETS = {
 
 
 LR_SCHEDULES = ("constant", "cosine")
+STATE_STATS = ("base", "task")
 
 
 # Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
@@ -355,7 +357,7 @@ def main(argv=None):
     plumbing.add_config_flags(p, FinetuneConfig, PRESETS,
                               types={"lr": float, "dropout": float, "history_drop": float},
                               choices={"lr_schedule": LR_SCHEDULES,
-                                       "state_stats": ("base", "task")})
+                                       "state_stats": STATE_STATS})
     args = p.parse_args(argv)
     methods = SINGLE if args.method == "all" else [args.method]
     unknown = [m for m in methods if m not in SINGLE + MULTI]

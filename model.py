@@ -202,6 +202,12 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x), mod), kv
 
 
+def state_scale(std):
+    """The std a state dim is divided by: dims that never vary (padding) keep scale 1."""
+    std = torch.as_tensor(std)
+    return torch.where(std > 1e-6, std, 1.0)
+
+
 class MDDT(nn.Module):
     def __init__(self, cfg):
         super().__init__()
@@ -267,10 +273,13 @@ class MDDT(nn.Module):
         """Inputs as in forward -> (B, T * tokens_per_step, d) token embeddings after the embedding
         LayerNorm, each token type at cfg.slots (the L2M query mean-pools the state tokens,
         section 2.2). time=False leaves out the timestep embedding; mod['embed']: see
-        ModulatedLinear."""
+        ModulatedLinear; mod['state_norm']: (mean, std), each (B, 1, state_dim), standardise the
+        states in place of the base's scale (ModulationPool's task_stats)."""
         B, T, _ = states.shape
         a = self.embed_actions(actions, act_mask[:, None, :].expand(B, T, -1))  # (B, T, 6 or 1, d)
-        s = self.state_emb((states - self.state_mean) / self.state_std)[:, :, None]
+        # the state scale: the base's, or per sample the one of its L2M key (mod['state_norm'])
+        mean, std = (mod or {}).get("state_norm", (self.state_mean, self.state_std))
+        s = self.state_emb((states - mean) / std)[:, :, None]
         g = self.rtg_emb(rtg[..., None])[:, :, None]
         r = self.rew_emb(rewards[..., None])[:, :, None]
         x = torch.cat([s, g, a, r], dim=2)  # (B, T, tokens_per_step, d)
@@ -284,9 +293,8 @@ class MDDT(nn.Module):
     def set_state_norm(self, mean, std):
         """mean, std (204,): the data's per-dim statistics; dims that never vary (padding) keep
         scale 1."""
-        std = torch.as_tensor(std)
         self.state_mean.copy_(torch.as_tensor(mean))
-        self.state_std.copy_(torch.where(std > 1e-6, std, 1.0))
+        self.state_std.copy_(state_scale(std))
 
     def trunk(self, x, mod=None, past=None, return_hidden=False, last_only=False, hide=None):
         """x (B, L, d) embedded tokens -> (ln_f output, per-layer (k, v), hidden states or None).
@@ -784,14 +792,23 @@ class ModulationPool(KeyPool):
     keys). n_identity: extra keys meaning 'no modulation' (task-agnostic retention): train them on
     pre-training data with among='identity' (only the key loss reaches them); acting, all keys
     compete. query: KeyPool's token, layer, history, query_time, key_loss.
+    task_stats (not in the paper): each key also holds a state scale, set_key_stats's, which the
+    states its modulator sees are standardised by in place of the base's; the query keeps the
+    base's. A new task's states can lie far outside the base's scale in dims the pre-training
+    tasks barely move (finger-spin's spinning hinge at 29 of its stds), where the frozen state
+    embedding and its LayerNorm drown every other dim and no modulator recovers them.
     """
 
     def __init__(self, cfg, size=30, kind="lora", rank=8, alpha=None, targets=("q", "v", "fc"),
-                 oracle=False, n_identity=0, **query):
+                 oracle=False, n_identity=0, task_stats=False, **query):
         super().__init__(cfg, size, n_identity=n_identity, keys=not oracle, **query)
         if kind not in ("lora", "ia3"):
             raise ValueError(f"modulator kind must be 'lora' or 'ia3', not {kind!r}")
-        self.oracle = oracle
+        self.oracle, self.task_stats = oracle, task_stats
+        if task_stats:
+            self.register_buffer("state_mean", torch.zeros(size, cfg.state_dim))
+            self.register_buffer("state_std", torch.ones(size, cfg.state_dim))
+            self.register_buffer("has_stats", torch.zeros(size, dtype=torch.bool))
         if kind == "lora":
             self.modulators = LoRA(cfg, rank, alpha, targets, n=size, pooled=True)
         else:
@@ -807,8 +824,21 @@ class ModulationPool(KeyPool):
         else:
             idx, aux = self.route(model, batch, among)
         j = idx[:, 0]
-        mod = self.modulators.mod(j.clamp(max=self.size - 1), keep=~self.identity[j])
+        k, keep = j.clamp(max=self.size - 1), ~self.identity[j]
+        mod = self.modulators.mod(k, keep=keep)
+        if self.task_stats:  # identity keys and keys without a scale: the base's
+            own = (keep & self.has_stats[k])[:, None, None]
+            mod["state_norm"] = (torch.where(own, self.state_mean[k][:, None], model.state_mean),
+                                 torch.where(own, self.state_std[k][:, None], model.state_std))
         return dict(mod=mod), aux
+
+    @torch.no_grad()
+    def set_key_stats(self, keys, mean, std):
+        """task_stats: keys (n,) long standardise states by mean, std (state_dim,) from now on
+        (state_scale)."""
+        self.state_mean[keys] = torch.as_tensor(mean).to(self.state_mean)
+        self.state_std[keys] = state_scale(std).to(self.state_std)
+        self.has_stats[keys] = True
 
 
 class PromptPool(KeyPool):

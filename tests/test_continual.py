@@ -141,6 +141,34 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
     assert res["lr"] == pytest.approx(1e-3) and "lr 0.001 ->" in err
 
 
+@pytest.mark.parametrize("method", ["l2m", "l2m-oracle"])
+def test_state_stats_task_gives_each_tasks_keys_its_scale(base, tmp_path, method):
+    """--state-stats task: the keys each task trained (the oracle's key i) hold that task's state
+    scale after the sequence; the keys no task took hold the last task's; methods without a key
+    per task refuse it."""
+    data, ckpt = base
+    res = continual.run(method, SEQ, tiny_cfg(state_stats="task"), str(ckpt), str(data), tmp_path)
+    final = states(tmp_path)[-1]
+    scale = {t: pretrain.state_stats([pretrain.load_datasets([t], str(data))[t]]) for t in SEQ}
+    assert not np.allclose(scale[SEQ[0]][0], scale[SEQ[1]][0])
+    taken = set()
+    for i, t in enumerate(SEQ):
+        keys = [i] if method == "l2m-oracle" else [int(k) for k in res["keys"][t]["trained"]]
+        keys = [k for k in keys if k not in taken]   # a later task may share a key
+        assert keys
+        taken |= set(keys)
+        for k in keys:
+            np.testing.assert_allclose(final["peft.state_mean"][k], scale[t][0], atol=1e-6)
+            np.testing.assert_allclose(final["peft.state_std"][k],
+                                       np.where(scale[t][1] > 1e-6, scale[t][1], 1), atol=1e-6)
+    assert final["peft.has_stats"].all()
+    for k in set(range(len(final["peft.has_stats"]))) - taken:   # l2m's untaken keys
+        np.testing.assert_allclose(final["peft.state_mean"][k], scale[SEQ[-1]][0], atol=1e-6)
+    with pytest.raises(plumbing.UserError, match="l2m or l2m-oracle"):
+        continual.run("l2p-pt", SEQ, tiny_cfg(state_stats="task"), str(ckpt), str(data),
+                      tmp_path / "l2p")
+
+
 def penalty(net):
     return float(net.anchor(net, None)[1]["loss"].detach())
 

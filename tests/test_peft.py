@@ -211,6 +211,33 @@ def test_oracle_routes_by_task_index():
         pool(model, b)
 
 
+def test_task_stats_standardise_each_key_by_its_own_scale():
+    """task_stats: a sample routed to a key with a scale (set_key_stats) is standardised by it,
+    one routed to a key without one, or to an identity key, by the base's; the query keeps the
+    base's scale."""
+    model = tiny()
+    pool = ModulationPool(model.cfg, size=3, oracle=True, task_stats=True).eval()  # B = 0
+    b = {k: v[:1].expand(3, *v.shape[1:]) for k, v in batch(model.cfg).items()}
+    mean, std = torch.randn(model.cfg.state_dim), torch.rand(model.cfg.state_dim) + 0.5
+    std[0] = 0.0   # a dim that never varies keeps scale 1
+    pool.set_key_stats(torch.tensor([1]), mean, std)
+    out = model(**b, **pool(model, b, task=torch.tensor([0, 1, 2]))[0])
+    torch.testing.assert_close(out[[0, 2]], model(**b)[[0, 2]])   # no scale: the base's
+    own = copy.deepcopy(model)
+    own.set_state_norm(mean, std)
+    assert own.state_std[0] == 1
+    torch.testing.assert_close(out[1], own(**b)[1], atol=1e-6, rtol=1e-6)
+    assert not torch.allclose(out[1], out[0])
+    keyed = ModulationPool(model.cfg, size=3, n_identity=1, task_stats=True).eval()
+    keyed.set_key_stats(torch.arange(3), mean, std)
+    q = keyed.query(model, b)
+    torch.testing.assert_close(q, ModulationPool(model.cfg, size=3).query(model, b))
+    with torch.no_grad():
+        keyed.keys[:3] = -q[0]   # every sample routes to the identity key
+    out = model(**b, **keyed(model, b)[0])
+    torch.testing.assert_close(out, model(**b))
+
+
 def test_identity_keys_leave_the_model_unmodulated():
     model = tiny()
     torch.manual_seed(2)
