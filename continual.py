@@ -204,9 +204,9 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
             net.anchor = EWC(net, cfg.ewc_lambda, fisher=method == "ewc")
             return net.anchor
         return None
-    if cfg.state_stats == "task" and not method.startswith("l2m"):
-        raise plumbing.UserError("--state-stats task needs a key per task to hold the scale: "
-                                 "l2m or l2m-oracle")
+    if cfg.state_stats != "base" and not method.startswith("l2m"):
+        raise plumbing.UserError(f"--state-stats {cfg.state_stats} needs a key per task to hold "
+                                 "the scale: l2m or l2m-oracle")
     net.requires_grad_(False)
     layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2),
              "last": net.cfg.n_layer}
@@ -220,18 +220,20 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
             net.peft = M.ModulationPool(net.cfg, size=len(tasks) if oracle else cfg.pool_size or 30,
                                         kind=cfg.modulator, rank=cfg.lora_rank, oracle=oracle,
                                         n_identity=identity,
-                                        task_stats=cfg.state_stats == "task", **query)
+                                        task_stats=cfg.state_stats != "base", **query)
     except ValueError as e:
         raise plumbing.UserError(f"--query-token / --query-layer / --modulator / --key-loss: {e}")
     return net.peft
 
 
-def set_task_stats(pool, i: int, dataset) -> None:
-    """--state-stats task: the keys task i may take (the oracle's key i; L2M's keys no earlier
-    task selected, eq. 3's penalty steers it there) standardise states by task i's data."""
+def set_task_stats(net, i: int, dataset, how: str) -> None:
+    """--state-stats task or widen: the keys task i may take (the oracle's key i; L2M's keys no
+    earlier task selected, eq. 3's penalty steers it there) standardise states by task i's scale
+    (finetune.task_state_scale)."""
+    pool = net.peft
     keys = (torch.tensor([i]) if pool.oracle else
             torch.nonzero((pool.frozen == 0) & ~pool.identity).flatten())
-    pool.set_key_stats(keys, *pretrain.state_stats([dataset]))
+    pool.set_key_stats(keys, *finetune.task_state_scale(net, [dataset], how))
 
 
 def identity_keys(method: str, cfg: ContinualConfig) -> int:
@@ -431,8 +433,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     for i, task in enumerate(tasks):
         sub = task_folder(out, i, task)
         if i >= done:
-            if cfg.state_stats == "task":
-                set_task_stats(s.net.peft, i, s.datasets[task])
+            if cfg.state_stats != "base":
+                set_task_stats(s.net, i, s.datasets[task], cfg.state_stats)
             # 1) train on task i; its final evaluation scores every task: row i of the matrix
             pretrain.train(s.net, s.learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
                            eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),

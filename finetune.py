@@ -77,9 +77,11 @@ class AdaptConfig:
                      low=0)
     state_stats: str = flag("base", "'base': states standardised by the pre-training data's "
                                     "statistics, as the base model learned them; 'task': by the "
-                                    "task's own data (continual: L2M's keys, each by its task's, "
-                                    "see model.ModulationPool), since a new task can sit far "
-                                    "outside the base's scale", ablation=True)
+                                    "task's own data; 'widen': the base's, each dim's scale "
+                                    "widened to the task's spread about the base's mean where "
+                                    "that is larger (a new task can sit far outside the base's "
+                                    "scale). Continual: L2M's keys, each by its task's "
+                                    "(model.ModulationPool)", ablation=True)
 
 
 @dataclass
@@ -107,7 +109,20 @@ PRESETS = {
 
 
 LR_SCHEDULES = ("constant", "cosine")
-STATE_STATS = ("base", "task")
+STATE_STATS = ("base", "task", "widen")
+
+
+def task_state_scale(net: M.MDDT, datasets: list, how: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """--state-stats task or widen: (mean, std) (state_dim,) to standardise the states of
+    `datasets` by. 'widen' keeps the base's mean and scale in every dim where the task's RMS
+    deviation from that mean fits inside the base's std, so the base reads the task as it learned
+    to, and widens the scale to that deviation where it does not (z's RMS then <= 1)."""
+    mean, std = (torch.as_tensor(a).to(net.state_mean) for a in pretrain.state_stats(datasets))
+    if how == "task":
+        return mean, std
+    spread = torch.sqrt(std ** 2 + (mean - net.state_mean) ** 2)
+    return net.state_mean.clone(), torch.where(std > 1e-6, torch.maximum(net.state_std, spread),
+                                               net.state_std)
 
 
 # Settings added to the adapting stages (finetune.py, continual.py) after runs were committed, with
@@ -255,8 +270,10 @@ def base_model(method: str, pretrained: str, datasets: dict,
     standardises = not torch.all(net.state_std == 1)
     scratch = method == "ft-mt-scratch"
     net, sha = (M.MDDT(net.cfg), None) if scratch else (net, plumbing.sha256(pretrained))
-    if standardises and (sha is None or cfg.state_stats == "task"):
+    if standardises and sha is None:
         net.set_state_norm(*pretrain.state_stats(list(datasets.values())))
+    elif cfg.state_stats != "base":
+        net.set_state_norm(*task_state_scale(net, list(datasets.values()), cfg.state_stats))
     return net, sha
 
 

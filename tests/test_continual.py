@@ -13,6 +13,7 @@ import torch
 import analyze
 import collect
 import continual
+import finetune
 import plumbing
 import pretrain
 
@@ -141,16 +142,18 @@ def test_l2m_counts_freeze_after_each_task_and_keys_are_logged(base, tmp_path, c
     assert res["lr"] == pytest.approx(1e-3) and "lr 0.001 ->" in err
 
 
-@pytest.mark.parametrize("method", ["l2m", "l2m-oracle"])
-def test_state_stats_task_gives_each_tasks_keys_its_scale(base, tmp_path, method):
-    """--state-stats task: the keys each task trained (the oracle's key i) hold that task's state
-    scale after the sequence; the keys no task took hold the last task's; methods without a key
-    per task refuse it."""
+@pytest.mark.parametrize("method, how", [("l2m", "task"), ("l2m-oracle", "widen")])
+def test_state_stats_give_each_tasks_keys_its_scale(base, tmp_path, method, how):
+    """--state-stats task or widen: the keys each task trained (the oracle's key i) hold that
+    task's state scale (finetune.task_state_scale) after the sequence; the keys no task took hold
+    the last task's; methods without a key per task refuse it."""
     data, ckpt = base
-    res = continual.run(method, SEQ, tiny_cfg(state_stats="task"), str(ckpt), str(data), tmp_path)
+    res = continual.run(method, SEQ, tiny_cfg(state_stats=how), str(ckpt), str(data), tmp_path)
     final = states(tmp_path)[-1]
-    scale = {t: pretrain.state_stats([pretrain.load_datasets([t], str(data))[t]]) for t in SEQ}
-    assert not np.allclose(scale[SEQ[0]][0], scale[SEQ[1]][0])
+    net = pretrain.load_pretrained(ckpt)
+    scale = {t: [x.numpy() for x in finetune.task_state_scale(
+        net, [pretrain.load_datasets([t], str(data))[t]], how)] for t in SEQ}
+    assert not np.allclose(scale[SEQ[0]][1], scale[SEQ[1]][1])
     taken = set()
     for i, t in enumerate(SEQ):
         keys = [i] if method == "l2m-oracle" else [int(k) for k in res["keys"][t]["trained"]]
@@ -165,7 +168,7 @@ def test_state_stats_task_gives_each_tasks_keys_its_scale(base, tmp_path, method
     for k in set(range(len(final["peft.has_stats"]))) - taken:   # l2m's untaken keys
         np.testing.assert_allclose(final["peft.state_mean"][k], scale[SEQ[-1]][0], atol=1e-6)
     with pytest.raises(plumbing.UserError, match="l2m or l2m-oracle"):
-        continual.run("l2p-pt", SEQ, tiny_cfg(state_stats="task"), str(ckpt), str(data),
+        continual.run("l2p-pt", SEQ, tiny_cfg(state_stats=how), str(ckpt), str(data),
                       tmp_path / "l2p")
 
 

@@ -193,23 +193,32 @@ def test_a_finished_run_is_reused_only_for_the_same_settings(base, tmp_path):
                      str(ckpt), str(data), out)
 
 
-@pytest.mark.parametrize("method, stats", [("ft", "base"), ("ft", "task"),
+@pytest.mark.parametrize("method, stats", [("ft", "base"), ("ft", "task"), ("lora", "widen"),
                                            ("ft-mt-scratch", "base")])
-def test_state_stats_base_or_task(base, tmp_path, method, stats):
+def test_state_stats_base_task_or_widen(base, tmp_path, method, stats):
     """Fine-tuning standardises states by the base's statistics; --state-stats task (and the fresh
-    model of ft-mt-scratch) by the fine-tuning data's. finetuned.pt keeps the scale it trained
-    with, so the loaded model acts on the same inputs."""
+    model of ft-mt-scratch) by the fine-tuning data's; widen by the base's mean and, per dim, the
+    larger of the base's std and the task's RMS deviation from that mean (dims the task does not
+    move: the base's). finetuned.pt keeps the scale it trained with, so the loaded model acts on
+    the same inputs."""
     data, ckpt = base
-    base_mean = pretrain.load_pretrained(ckpt).state_mean
-    tasks = ["hammer-v3"] if method == "ft" else ["hammer-v3", "reach-v3"]
+    pre = pretrain.load_pretrained(ckpt)
+    tasks = ["hammer-v3", "reach-v3"] if method == "ft-mt-scratch" else ["hammer-v3"]
     cfg = finetune.FinetuneConfig(steps=2, batch_size=8, eval_every=0, eval_episodes=0,
                                   bf16=False, state_stats=stats)
     finetune.run(method, tasks, cfg, str(ckpt), str(data), tmp_path)
     net = finetune.load_finetuned(tmp_path / "finetuned.pt")
-    own, _ = pretrain.state_stats([collect.load_dataset(data / "metaworld" / t) for t in tasks])
-    expected = base_mean if (method, stats) == ("ft", "base") else torch.as_tensor(own)
+    own, own_std = map(torch.as_tensor, pretrain.state_stats(
+        [collect.load_dataset(data / "metaworld" / t) for t in tasks]))
+    expected = pre.state_mean if stats in ("base", "widen") and method != "ft-mt-scratch" else own
     assert torch.allclose(net.state_mean, expected.to(net.state_mean.dtype))
-    assert not torch.allclose(base_mean, torch.as_tensor(own, dtype=base_mean.dtype))
+    assert not torch.allclose(pre.state_mean, own.to(pre.state_mean.dtype))
+    if stats == "widen":
+        spread = torch.sqrt(own_std ** 2 + (own - pre.state_mean) ** 2)
+        moves = own_std > 1e-6
+        assert torch.allclose(net.state_std[moves], torch.maximum(pre.state_std, spread)[moves])
+        assert torch.equal(net.state_std[~moves], pre.state_std[~moves])
+        assert (net.state_std > pre.state_std).any() and (net.state_std == pre.state_std).any()
 
 
 def test_lr_schedule_constant_or_cosine(base, tmp_path):
