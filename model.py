@@ -202,7 +202,7 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x), mod), kv
 
 
-def state_scale(std):
+def safe_std(std):
     """The std a state dim is divided by: dims that never vary (padding) keep scale 1."""
     std = torch.as_tensor(std)
     return torch.where(std > 1e-6, std, 1.0)
@@ -294,7 +294,7 @@ class MDDT(nn.Module):
         """mean, std (204,): the data's per-dim statistics; dims that never vary (padding) keep
         scale 1."""
         self.state_mean.copy_(torch.as_tensor(mean))
-        self.state_std.copy_(state_scale(std))
+        self.state_std.copy_(safe_std(std))
 
     def trunk(self, x, mod=None, past=None, return_hidden=False, last_only=False, hide=None):
         """x (B, L, d) embedded tokens -> (ln_f output, per-layer (k, v), hidden states or None).
@@ -835,9 +835,9 @@ class ModulationPool(KeyPool):
     @torch.no_grad()
     def set_key_stats(self, keys, mean, std):
         """task_stats: keys (n,) long standardise states by mean, std (state_dim,) from now on
-        (state_scale)."""
+        (safe_std)."""
         self.state_mean[keys] = torch.as_tensor(mean).to(self.state_mean)
-        self.state_std[keys] = state_scale(std).to(self.state_std)
+        self.state_std[keys] = safe_std(std).to(self.state_std)
         self.has_stats[keys] = True
 
 
