@@ -85,6 +85,10 @@ class ContinualConfig(finetune.AdaptConfig):
     key_loss: str = flag("pull", "the pool's key term (eq. 4): pull, the paper's (the selected key "
                                  "toward the query), or contrast (a cross-entropy over all keys, so "
                                  "that acting picks the key training did)", ablation=True)
+    query_clip: float | None = flag(None, "the query reads each standardised state dim clipped to "
+                                          "[-C, C] (default: unclipped, the paper's), so a new "
+                                          "task's dim far outside the base's scale does not "
+                                          "decide it", low=0.1, ablation=True)
 
 
 PRESETS = {
@@ -211,7 +215,7 @@ def prepare(method: str, net: M.MDDT, cfg: ContinualConfig, tasks: list[str], id
     layer = {"embedding": 0, "first": 1, "middle": max(1, net.cfg.n_layer // 2),
              "last": net.cfg.n_layer}
     query = dict(token=cfg.query_token, layer=layer[cfg.query_layer], history=cfg.query_history,
-                 query_time=cfg.query_timestep, key_loss=cfg.key_loss)
+                 query_time=cfg.query_timestep, key_loss=cfg.key_loss, query_clip=cfg.query_clip)
     try:
         if method.startswith("l2p"):
             net.peft = M.METHODS[method](net.cfg, size=cfg.pool_size or 100, **query)
@@ -474,7 +478,8 @@ def main(argv=None):
                    help="also score the pre-training tasks before and after (retention)")
     plumbing.add_config_flags(p, ContinualConfig, PRESETS,
                               types={"lr": float, "pool_size": int, "identity_steps": int,
-                                     "dropout": float, "history_drop": float},
+                                     "dropout": float, "history_drop": float,
+                                     "query_clip": float},
                               choices={"query_layer": QUERY_LAYERS, "modulator": ("lora", "ia3"),
                                        "key_loss": ("pull", "contrast"),
                                        "lr_schedule": finetune.LR_SCHEDULES,

@@ -274,12 +274,16 @@ class MDDT(nn.Module):
         LayerNorm, each token type at cfg.slots (the L2M query mean-pools the state tokens,
         section 2.2). time=False leaves out the timestep embedding; mod['embed']: see
         ModulatedLinear; mod['state_norm']: (mean, std), each (B, 1, state_dim), standardise the
-        states in place of the base's scale (ModulationPool's task_stats)."""
+        states in place of the base's scale (ModulationPool's task_stats); mod['state_clip']: C,
+        clip the standardised states to [-C, C] (KeyPool's query_clip)."""
         B, T, _ = states.shape
         a = self.embed_actions(actions, act_mask[:, None, :].expand(B, T, -1))  # (B, T, 6 or 1, d)
         # the state scale: the base's, or per sample the one of its L2M key (mod['state_norm'])
         mean, std = (mod or {}).get("state_norm", (self.state_mean, self.state_std))
-        s = self.state_emb((states - mean) / std)[:, :, None]
+        z = (states - mean) / std
+        if (mod or {}).get("state_clip"):   # the L2M query's --query-clip (KeyPool)
+            z = z.clamp(-mod["state_clip"], mod["state_clip"])
+        s = self.state_emb(z)[:, :, None]
         g = self.rtg_emb(rtg[..., None])[:, :, None]
         r = self.rew_emb(rewards[..., None])[:, :, None]
         x = torch.cat([s, g, a, r], dim=2)  # (B, T, tokens_per_step, d)
@@ -687,13 +691,16 @@ class KeyPool(nn.Module):
     """Learned keys and the key-query selection that the L2P prompt pool and the L2M modulation
     pool share. Query (eq. 2): the mean over the last `history` timesteps of the `token` tokens
     ('state', or e.g. 'state+rtg') of the frozen model at `layer` (0: the embedding, with the
-    timestep embedding when query_time; i: block i's output). Keys >= size are identity keys: no
+    timestep embedding when query_time; i: block i's output). query_clip C (not the paper's): the
+    query's frozen model reads each standardised state dim clipped to [-C, C], so that a dim far
+    outside the base's scale (a new task's velocity at 29 stds) cannot drown the others in the
+    embedding's LayerNorm and make every fast state look alike. Keys >= size are identity keys: no
     modulation (section 3.3). The training loop adds aux['loss'] (eq. 4's key term; key_loss:
     'pull', the paper's, or 'contrast', see route) and calls freeze_counts() after each task (eq.
     3's penalty)."""
 
     def __init__(self, cfg, size, top_k=1, lam=0.5, token="state", layer=0, history=None,
-                 query_time=True, n_identity=0, keys=True, key_loss="pull"):
+                 query_time=True, n_identity=0, keys=True, key_loss="pull", query_clip=None):
         super().__init__()
         bad = set(token.split("+")) - set(cfg.slots)
         if bad or not 0 <= layer <= cfg.n_layer:
@@ -704,6 +711,7 @@ class KeyPool(nn.Module):
         self.size, self.top_k, self.lam, self.layer = size, top_k, lam, layer
         self.key_loss = key_loss
         self.history, self.query_time = history or cfg.context, query_time
+        self.query_mod = {"state_clip": query_clip} if query_clip else None
         self.slots = [s for t in token.split("+") for s in cfg.slots[t]]
         K = size + n_identity
         # U(-1, 1), as the authors' keys
@@ -720,10 +728,11 @@ class KeyPool(nn.Module):
         if self.layer == 0:
             # the embedded tokens after the embedding LayerNorm: the authors' query ('mean' over
             # the stacked input embeddings of the state tokens)
-            x = model.embed(**batch, time=self.query_time).view(B, T, n, -1)
+            x = model.embed(**batch, time=self.query_time, mod=self.query_mod).view(B, T, n, -1)
         else:  # one extra pass of the frozen model, unmodulated and without dropout
             was_training = model.training
-            x = model.eval()(**batch, return_hidden=True)[1][self.layer].view(B, T, n, -1)
+            x = model.eval()(**batch, mod=self.query_mod, return_hidden=True)[1][self.layer]
+            x = x.view(B, T, n, -1)
             model.train(was_training)
         w = torch.zeros(T, n, device=x.device)
         w[-self.history:, self.slots] = 1

@@ -238,6 +238,24 @@ def test_task_stats_standardise_each_key_by_its_own_scale():
     torch.testing.assert_close(out, model(**b))
 
 
+def test_query_clip_bounds_the_states_the_query_reads():
+    """query_clip C: the query reads the standardised states clipped to [-C, C], at the embedding
+    and after a block; states within C give the paper's query, the model itself is unclipped."""
+    model = tiny()
+    b = batch(model.cfg)
+    for layer in (0, 1):
+        paper = ModulationPool(model.cfg, size=3, layer=layer).query(model, b)
+        clip = ModulationPool(model.cfg, size=3, layer=layer, query_clip=6.0)
+        torch.testing.assert_close(clip.query(model, b), paper)   # |z| < 6 everywhere
+        far = {**b, "states": b["states"].clone()}
+        far["states"][..., 0] = 50.0   # one dim far outside the base's scale
+        clipped = {**b, "states": b["states"].clone()}
+        clipped["states"][..., 0] = 6.0 * model.state_std[0] + model.state_mean[0]
+        torch.testing.assert_close(clip.query(model, far), clip.query(model, clipped))
+        assert not torch.allclose(clip.query(model, far), paper)
+    assert not torch.allclose(model(**far), model(**clipped))
+
+
 def test_identity_keys_leave_the_model_unmodulated():
     model = tiny()
     torch.manual_seed(2)
