@@ -132,7 +132,8 @@ METHOD_ORDER = [*PAPER_SINGLE["cw10"], *(m for m in PAPER_CONTINUAL["cw10"] if m
 ABLATIONS = ("steps", "lr", "lr_scale", "lr_schedule", "lora_rank", "lora_targets",
              "adapter_reduction", "prompt_length", "modulator", "pool_size", "query_token",
              "query_layer", "query_history", "query_timestep", "ewc_lambda", "identity_keys",
-             "history_drop", "dropout", "reset_optimizer", "state_stats", "pretrained", "data")
+             "history_drop", "dropout", "reset_optimizer", "state_stats", "key_loss", "query_clip",
+             "pretrained", "data")
 MEASURE = {"metaworld": "success rate", "dmcontrol": "normalized score"}
 SHORT = {"metaworld": "MT", "dmcontrol": "DMC", "mean": "reward"}
 AGGREGATES = ("metaworld_success_rate", "dmcontrol_normalized_score", "mean_return")  # evaluate()'s

@@ -95,9 +95,10 @@ PRESETS = {
     "tiny": dict(steps=60, batch_size=32, eval_every=0, eval_episodes=1, fisher_batches=4,
                  fisher_batch_size=32, identity_steps=20),
     # 0.5% of the paper's samples per task (2000 x 64 against 100K x 256, single-task FT's): 20x
-    # its learning rates, and a fresh optimizer for each task
+    # its learning rates, a fresh optimizer for each task, and (as finetune.py's) the rate decayed
+    # to 0 over each task: L2M learned cartpole-swingup to 1.10, at a constant rate to 0.21-0.26
     "small": dict(steps=2000, batch_size=64, eval_every=0, eval_episodes=10, fisher_batches=10,
-                  identity_steps=1000, lr_scale=20.0, reset_optimizer=True),
+                  identity_steps=1000, lr_scale=20.0, reset_optimizer=True, lr_schedule="cosine"),
     "paper": dict(),
 }
 

@@ -62,7 +62,7 @@ class AdaptConfig:
     lr_schedule: str = flag("constant", "'constant': the authors' (no warm-up, no decay); "
                                         "'cosine': decays to 0 over each task's updates (not in "
                                         "the paper: a short run ends on a settled iterate; "
-                                        "finetune.py's small preset)")
+                                        "the small presets)")
     eval_every: int = flag(10_000, "evaluate online every N updates (0: only at the end of each "
                                    "task; multi-task baselines: 0.625 x tasks times N)", low=0)
     eval_episodes: int = flag(10, "episodes per task and evaluation", low=1)

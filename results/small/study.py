@@ -15,9 +15,10 @@ Parts, in order:
              the paper's 100 identity keys; ft, ewc and that L2M also score the pre-training tasks
              before and after (retention)
   ablations  seed 0, one default changed each: L2M's query token, layer and history, its pool
-             size and modulator on CW10; its optimizer (the paper's one across the sequence),
-             the first block's query and the query without the timestep on CW10 and DMC6 too;
-             LoRA's rank on the 16 tasks
+             size and modulator on CW10; its optimizer (the paper's one across the sequence) and
+             learning rate (the paper's constant one), the first block's query, the query
+             without the timestep and a state scale per key (--state-stats widen) on CW10 and
+             DMC6 too; LoRA's rank on the 16 tasks
 Runs go to results/small/runs/{finetune,continual}[-s<seed>]/ and results/small/runs/ablations/.
 `python analyze.py --runs results/small/runs --out results/small` remakes the tables and figures.
 """
@@ -57,8 +58,13 @@ L2M_ABLATIONS = {
     "one-optimizer": ["--no-reset-optimizer"],
     # a probe: the query without the timestep embedding, which episode starts of all tasks share
     "no-query-timestep": ["--no-query-timestep"],
+    # the paper's constant learning rate (the small preset decays it over each task)
+    "lr-constant": ["--lr-schedule", "constant"],
+    # each key standardises its modulator's states by its task's widened scale (not the paper's)
+    "state-stats-widen": ["--state-stats", "widen"],
 }
-ON_DMC6_TOO = ("one-optimizer", "query-layer-first", "no-query-timestep")
+ON_DMC6_TOO = ("one-optimizer", "query-layer-first", "no-query-timestep", "lr-constant",
+               "state-stats-widen")
 LORA_RANKS = (1, 2, 4, 16, 32)   # appendix 'What rank is required in LoRA?' (8 is the default's)
 
 
