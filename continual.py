@@ -88,7 +88,7 @@ class ContinualConfig(finetune.AdaptConfig):
     query_clip: float | None = flag(None, "the query reads each standardised state dim clipped to "
                                           "[-C, C] (default: unclipped, the paper's), so a new "
                                           "task's dim far outside the base's scale does not "
-                                          "decide it", low=0.1, ablation=True)
+                                          "decide it (a probe)", low=0.1, ablation=True)
 
 
 PRESETS = {

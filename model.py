@@ -691,13 +691,13 @@ class KeyPool(nn.Module):
     """Learned keys and the key-query selection that the L2P prompt pool and the L2M modulation
     pool share. Query (eq. 2): the mean over the last `history` timesteps of the `token` tokens
     ('state', or e.g. 'state+rtg') of the frozen model at `layer` (0: the embedding, with the
-    timestep embedding when query_time; i: block i's output). query_clip C (not the paper's): the
-    query's frozen model reads each standardised state dim clipped to [-C, C], so that a dim far
-    outside the base's scale (a new task's velocity at 29 stds) cannot drown the others in the
-    embedding's LayerNorm and make every fast state look alike. Keys >= size are identity keys: no
-    modulation (section 3.3). The training loop adds aux['loss'] (eq. 4's key term; key_loss:
-    'pull', the paper's, or 'contrast', see route) and calls freeze_counts() after each task (eq.
-    3's penalty)."""
+    timestep embedding when query_time; i: block i's output). query_clip C (a probe, not the
+    paper's): the query's frozen model reads each standardised state dim clipped to [-C, C], so a
+    dim far outside the base's scale (a new task's velocity at 29 stds) cannot drown the others in
+    the embedding's LayerNorm (at C = 5 it also hid what tells finger-spin apart: results/README).
+    Keys >= size are identity keys: no modulation (section 3.3). The training loop adds
+    aux['loss'] (eq. 4's key term; key_loss: 'pull', the paper's, or 'contrast', see route) and
+    calls freeze_counts() after each task (eq. 3's penalty)."""
 
     def __init__(self, cfg, size, top_k=1, lam=0.5, token="state", layer=0, history=None,
                  query_time=True, n_identity=0, keys=True, key_loss="pull", query_clip=None):
