@@ -79,3 +79,51 @@ def test_the_study_holds_the_issue_set_and_refuses_another_base(tmp_path, monkey
     (folder / "config.json").write_text(json.dumps({"pretrained": {"sha256": plumbing.sha256(
         base)}}))
     study.refuse_other_bases(jobs, base)
+
+
+def test_the_finished_base_ships_in_one_commit(tmp_path, monkeypatch):
+    """results/base/run.py's ship: the base before and its studies move aside, the new weights
+    and curves take results/small, both sha256s go in the README, resume.pt leaves the tree."""
+    import importlib.util
+    import torch
+    spec = importlib.util.spec_from_file_location("base_run", ROOT / "results/base/run.py")
+    run = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run)
+    repo, old_sha = tmp_path / "repo", "ab" * 32
+    small, base = repo / "results/small", repo / "results/base"
+    (small / "runs/pretrain").mkdir(parents=True)
+    base.mkdir()
+    (repo / "README.md").write_text(f"| file | sha256 |\n| `results/small/model.pt` | `{old_sha}` "
+                                    "| - |\n")
+    for path, text in [(small / "study.py", "queue"), (small / "model.pt", "old weights"),
+                       (small / "single_task.md", "old table"), (base / "resume.pt", "resume"),
+                       (small / "runs/pretrain/metrics.jsonl", '{"step": 24000}\n'),
+                       (base / "config.json", '{"train": {"steps": 10}}'),
+                       (base / "metrics.jsonl", '{"step": 10, "eval": {}}\n')]:
+        path.write_text(text)
+    git(repo, "init", "-q")
+    git(repo, "config", "user.email", "t@t")
+    git(repo, "config", "user.name", "t")
+    git(repo, "add", ".")
+    git(repo, "commit", "-q", "-m", "before")
+    monkeypatch.setattr(run, "ROOT", repo)
+    monkeypatch.setattr(run, "HERE", base)
+    weights = {"w": torch.ones(3)}
+    torch.save({"model": weights, "config": {}, "step": 9}, base / "ckpt.pt")
+    with pytest.raises(plumbing.UserError, match="at update 9 of 10"):
+        run.ship()
+    assert git(repo, "status", "--porcelain", "--untracked-files=no") == ""   # nothing moved
+    torch.save({"model": weights, "config": {}, "step": 10}, base / "ckpt.pt")
+    run.ship()
+    assert git(repo, "status", "--porcelain", "--untracked-files=no") == ""   # one commit
+    assert sorted(git(repo, "ls-files").split()) == [
+        "README.md", "results/small-24k-base/model.pt", "results/small-24k-base/runs/pretrain/"
+        "metrics.jsonl", "results/small-24k-base/single_task.md", "results/small/model.pt",
+        "results/small/runs/pretrain/config.json", "results/small/runs/pretrain/metrics.jsonl",
+        "results/small/study.py"]
+    assert plumbing.read_checkpoint(small / "model.pt")["model"]["w"].dtype == torch.bfloat16
+    readme = (repo / "README.md").read_text()
+    assert f"| `results/small/model.pt` | `{plumbing.sha256(small / 'model.pt')}` | - |" in readme
+    assert f"| `results/small-24k-base/model.pt` | `{old_sha}` | - |" in readme
+    with pytest.raises(plumbing.UserError):   # once only
+        run.ship()

@@ -1,12 +1,14 @@
-"""The rows of results/README's "The base in training": one a closed-loop evaluation in
-results/base/metrics.jsonl (pretrain.py logs one every --eval-every updates).
+"""The rows of results/README's "The base in training": one a closed-loop evaluation in the
+run's metrics.jsonl (pretrain.py logs one every --eval-every updates).
 
-    python results/base/table.py
+    python results/base/table.py                     # the shipped base, results/small/runs/pretrain
+    python results/base/table.py --run results/base  # the run in training
 
 loss: the mean of the logged losses over the 5K updates before the evaluation; MT40: the success
 rate at the last step of each task (mean, and the IQM over tasks with its 95% CI), at any step, and
 the tasks at 0 and at >= 0.5; DMC10: the normalized score by the paper's constants.
 """
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -36,7 +38,11 @@ def row(ev: dict, losses: list) -> str:
 
 
 def main():
-    lines = [json.loads(x) for x in (HERE / "metrics.jsonl").read_text().splitlines()]
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--run", default=str(HERE.parents[1] / "results/small/runs/pretrain"),
+                   help="a pre-training run folder")
+    lines = [json.loads(x) for x in (Path(p.parse_args().run) / "metrics.jsonl").read_text()
+             .splitlines()]
     print("| update | loss (mean of the 5K before) | MT40 last step: mean, IQM [95% CI] | "
           "MT40 any step | MT40 tasks at 0 / >= 0.5 | DMC10: mean, IQM [95% CI] |")
     print("|---|---|---|---|---|---|")
