@@ -107,6 +107,8 @@ def main():
     p.add_argument("--test-windows", type=int, default=2_000, help="a task, from other draws")
     p.add_argument("--pool-sizes", default="30,60,120", help="the replay's pool sizes")
     p.add_argument("--seeds", type=int, default=3, help="the replay's seeds")
+    p.add_argument("--query-token", default="state", help="the tokens the query averages "
+                   "(continual.py --query-token; the paper's: state)")
     p.add_argument("--out", default=None, help="also write the tables to this .md")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -116,7 +118,8 @@ def main():
     if missing:
         sys.exit(f"no data for {', '.join(missing)} under {args.data}: run collect.py first")
     net = pretrain.load_pretrained(args.pretrained).eval()
-    pool, K, rng = M.KeyPool(net.cfg, 1), net.cfg.context, np.random.default_rng(0)
+    pool = M.KeyPool(net.cfg, 1, token=args.query_token)
+    K, rng = net.cfg.context, np.random.default_rng(0)
     train = [queries(net, pool, data[t], args.train_windows, K, rng) for t in tasks]
     test = [queries(net, pool, data[t], args.test_windows, K, rng) for t in tasks]
     first = [queries(net, pool, data[t], 500, 1, rng, first=1) for t in tasks]
