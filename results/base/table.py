@@ -9,7 +9,6 @@ rate at the last step of each task (mean, and the IQM over tasks with its 95% CI
 the tasks at 0 and at >= 0.5; DMC10: the normalized score by the paper's constants.
 """
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -19,6 +18,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[1]))
 import analyze  # noqa: E402
 import collect  # noqa: E402
+import plumbing  # noqa: E402
 import pretrain  # noqa: E402
 
 
@@ -41,8 +41,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--run", default=str(HERE.parents[1] / "results/small/runs/pretrain"),
                    help="a pre-training run folder")
-    lines = [json.loads(x) for x in (Path(p.parse_args().run) / "metrics.jsonl").read_text()
-             .splitlines()]
+    lines = plumbing.read_jsonl(Path(p.parse_args().run) / "metrics.jsonl")
     print("| update | loss (mean of the 5K before) | MT40 last step: mean, IQM [95% CI] | "
           "MT40 any step | MT40 tasks at 0 / >= 0.5 | DMC10: mean, IQM [95% CI] |")
     print("|---|---|---|---|---|---|")
