@@ -700,6 +700,7 @@ def report_pretrain(runs: list, out: Path, resamples: int, written: list, notes:
     axes[0].set(xlabel="update", ylabel="action loss", title="pre-training loss")
     axes[1].set(xlabel="update", ylabel="score", title="pre-training tasks, online (- MT, -- DMC)")
     for ax in axes:
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}K")  # 300K updates: short ticks
         if ax.lines:
             ax.legend(fontsize=7)
     save(fig, out, "pretrain_curves", written)
