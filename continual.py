@@ -441,14 +441,16 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             if cfg.state_stats != "base":
                 set_task_stats(s.net, i, s.datasets[task], cfg.state_stats)
             # 1) train on task i; its final evaluation scores every task: row i of the matrix
+            resumed = (sub / "ckpt.pt").exists()   # killed part-way through this task
             pretrain.train(s.net, s.learner, {task: s.datasets[task]}, loop, sub, eval_tasks=tasks,
-                           eval_targets=s.datasets, resume=(sub / "ckpt.pt").exists(),
-                           optimizer=optimizer)
+                           eval_targets=s.datasets, resume=resumed, optimizer=optimizer)
             # 2) end the task (the pool's counts, EWC's Fisher) and keep what the next one starts
             #    from, with a marker holding the keys the task selected while training
             keys = end_task(s.learner, s.net, s.datasets[task], cfg, s.device, cfg.seed * 1000 + i)
             save_state(s.net, optimizer, sub)
             plumbing.write_json(sub / "done.json", {"task": task, **keys})
+            if resumed:   # a task's remainder says nothing of a task's time: time from here
+                done, t_seq = i + 1, time.time()
         # 3) row i of the performance matrix, and the time the rest of the sequence takes
         ev = pretrain.last_evaluation(sub)["tasks"]
         row = [pretrain.task_score(t, ev[t]) for t in tasks]
