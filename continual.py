@@ -433,7 +433,8 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
     loop = finetune.loop_config(cfg, s.lr, cfg.steps)
     optimizer = None if cfg.reset_optimizer else s.net.to(s.device).configure_optimizer(
         loop.weight_decay, loop.lr, (loop.beta1, loop.beta2))
-    done, t_seq = resume_point(s.net, optimizer, out, tasks), time.time()
+    done = resume_point(s.net, optimizer, out, tasks)
+    t_seq, timed = time.time(), 0   # the ETA: tasks this process trained whole since t_seq
     # The continual loop (section 2.2)
     for i, task in enumerate(tasks):
         sub = task_folder(out, i, task)
@@ -449,15 +450,17 @@ def run(method: str, tasks: list[str], cfg: ContinualConfig, pretrained: str, da
             keys = end_task(s.learner, s.net, s.datasets[task], cfg, s.device, cfg.seed * 1000 + i)
             save_state(s.net, optimizer, sub)
             plumbing.write_json(sub / "done.json", {"task": task, **keys})
-            if resumed:   # a task's remainder says nothing of a task's time: time from here
-                done, t_seq = i + 1, time.time()
+            if resumed:   # only its remainder ran here: time the sequence from its end
+                t_seq = time.time()
+            else:
+                timed += 1
         # 3) row i of the performance matrix, and the time the rest of the sequence takes
         ev = pretrain.last_evaluation(sub)["tasks"]
         row = [pretrain.task_score(t, ev[t]) for t in tasks]
         trained_keys = plumbing.read_json(sub / "done.json").get("keys_trained")
         own = own_keys(trained_keys, ev[task].get("keys"))   # a pool's routing of task i
-        trained, left = i + 1 - done, len(tasks) - i - 1   # tasks trained by this process, to go
-        eta = (time.time() - t_seq) / trained * left if trained > 0 and left else None
+        left = len(tasks) - i - 1
+        eta = (time.time() - t_seq) / timed * left if timed and left else None
         print(f"[{i + 1}/{len(tasks)}] after {task}: " + " ".join(f"{x:.2f}" for x in row)
               + (f"; {own:.2f} of its acting steps on its keys" if own is not None else "")
               + (f"; the sequence ends in ~{eta / 60:.0f} min" if eta is not None else ""),
